@@ -1,0 +1,274 @@
+"""Differentiable per-class mask rendering with Mitsuba 3 (no rasteriser).
+
+Each mesh is an ``area`` emitter whose RGB radiance is the one-hot colour of its class,
+over a black ``diffuse`` BSDF, so a pixel's value is the fraction of its footprint
+covered by the *visible* surface of that class: occlusion between meshes is real.
+The ``direct_projective`` integrator differentiates the visibility discontinuities
+(silhouettes) with projective sampling; indirect silhouettes are switched off
+(``sppi = 0``) because nothing is lit indirectly. Gradients reach the torch vertex
+tensors through ``@dr.wrap(source='torch', target='drjit')``.
+
+.. list-table:: Scene
+   :header-rows: 1
+
+   * - part
+     - plugin and settings
+   * - integrator
+     - ``direct_projective``, ``sppi: 0``
+   * - sensor
+     - ``perspective`` at the origin looking along +z, image y down (OpenCV axes);
+       ``fov`` from fy, ``principal_point_offset_x/y`` from (cx, cy)
+   * - film
+     - ``hdrfilm``, ``rfilter: box``, ``sample_border: True``
+   * - mesh ``mesh_k``
+     - ``area`` emitter (radiance = class colour), ``diffuse`` BSDF (reflectance 0)
+
+Classes are packed three to a pass (RGB); C classes take ceil(C / 3) passes of the
+same scene with other radiances, all inside one wrapped call. Mesh topology may change
+between calls (marching cubes re-extracts garments): new ``faces`` and
+``vertex_positions`` are written into the same mesh slots, which does not recompile
+kernels per size. A camera with fx != fy is handled exactly by scaling world x by
+fx / fy before rendering with focal length fy.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import torch
+
+from fitting.backend import init_mitsuba
+from fitting.camera import Camera
+
+logger = logging.getLogger(__name__)
+
+# A placeholder triangle behind the camera stands in for an empty mesh slot.
+_HIDDEN_TRIANGLE = ((0.0, 0.0, -10.0), (1e-3, 0.0, -10.0), (0.0, 1e-3, -10.0))
+
+
+@dataclass(frozen=True)
+class MeshInput:
+    """One mesh to render.
+
+    Args:
+        vertices: (V, 3) float tensor, camera frame in metres; may require grad.
+        faces: (F, 3) integer tensor of vertex indices.
+        label: class index in ``[0, num_classes)``; channel ``label`` of the output.
+    """
+
+    vertices: torch.Tensor
+    faces: torch.Tensor
+    label: int
+
+
+class MaskRenderer:
+    """Soft per-class masks of triangle meshes, differentiable w.r.t. vertex positions.
+
+    Parameter ``camera`` (:class:`Camera`): intrinsics and image size.
+
+    Parameter ``num_classes`` (``int``): output channels C. (Default: 3)
+
+    Parameter ``spp`` (``int``): samples per pixel of the differentiable path. (Default: 4)
+
+    Parameter ``device`` (``str``): ``'auto'``, ``'cpu'`` or ``'cuda'``; the Mitsuba
+    variant is chosen once per process by :func:`fitting.backend.init_mitsuba`.
+
+    Example::
+
+        r = MaskRenderer(Camera.default(128, 128), num_classes=3)
+        masks = r.render([MeshInput(v_body, f_body, 0), MeshInput(v_shirt, f_shirt, 1)])
+        loss = soft_iou_loss(masks, target)   # masks: (128, 128, 3)
+        loss.backward()                        # gradients in v_body, v_shirt
+    """
+
+    def __init__(self, camera: Camera, num_classes: int = 3, spp: int = 4, device: str = "auto"):
+        if not isinstance(camera, Camera):
+            raise TypeError(f"camera must be a fitting.camera.Camera, got {type(camera).__name__}")
+        if num_classes < 1:
+            raise ValueError(f"num_classes must be >= 1, got {num_classes}")
+        if spp < 1:
+            raise ValueError(f"spp must be >= 1, got {spp}")
+        self.info = init_mitsuba(device)
+        self.camera = camera
+        self.num_classes = int(num_classes)
+        self.spp = int(spp)
+        self.num_passes = math.ceil(self.num_classes / 3)
+        self._scene = None
+        self._params = None
+        self._slots = 0
+        self._wrapped = self._make_wrapped()
+
+    # ------------------------------------------------------------------ scene
+    def _scene_dict(self, slots: int) -> dict:
+        import mitsuba as mi
+
+        cam = self.camera
+        fov_y = math.degrees(2.0 * math.atan(0.5 * cam.height / cam.fy))
+        scene = {
+            "type": "scene",
+            "integrator": {"type": "direct_projective", "sppi": 0},
+            "sensor": {
+                "type": "perspective",
+                "fov_axis": "y",
+                "fov": fov_y,
+                # Mitsuba measures the offset in film widths/heights, towards -x / -y of the image
+                "principal_point_offset_x": (cam.width / 2 - cam.cx) / cam.width,
+                "principal_point_offset_y": (cam.height / 2 - cam.cy) / cam.height,
+                "near_clip": 1e-3,
+                "far_clip": 1e4,
+                "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 0], target=[0, 0, 1], up=[0, -1, 0]),
+                "film": {
+                    "type": "hdrfilm",
+                    "width": cam.width,
+                    "height": cam.height,
+                    "rfilter": {"type": "box"},
+                    "sample_border": True,
+                    "pixel_format": "rgb",
+                },
+                "sampler": {"type": "independent", "sample_count": self.spp},
+            },
+        }
+        for k in range(slots):
+            scene[f"mesh_{k}"] = self._placeholder_mesh(f"mesh_{k}")
+        return scene
+
+    @staticmethod
+    def _placeholder_mesh(name: str):
+        import mitsuba as mi
+
+        props = mi.Properties()
+        props["bsdf"] = mi.load_dict({"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}})
+        props["emitter"] = mi.load_dict({"type": "area", "radiance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}})
+        mesh = mi.Mesh(name, 3, 1, props=props, has_vertex_normals=False, has_vertex_texcoords=False)
+        p = mi.traverse(mesh)
+        p["vertex_positions"] = mi.Float([c for v in _HIDDEN_TRIANGLE for c in v])
+        p["faces"] = mi.UInt32([0, 1, 2])
+        p.update()
+        return mesh
+
+    def _ensure_slots(self, n: int) -> None:
+        if self._scene is not None and n <= self._slots:
+            return
+        import mitsuba as mi
+
+        slots = max(n, 4)
+        self._scene = mi.load_dict(self._scene_dict(slots))
+        self._params = mi.traverse(self._scene)
+        self._slots = slots
+        logger.debug("mask scene built with %d mesh slots", slots)
+
+    # --------------------------------------------------------------- wrapped
+    def _make_wrapped(self):
+        import drjit as dr
+        import mitsuba as mi
+
+        renderer = self
+
+        @dr.wrap(source="torch", target="drjit")
+        def render_drjit(vertices, faces, labels, spp, seed):
+            params = renderer._params
+            cam = renderer.camera
+            sx = cam.fx / cam.fy
+            n = len(vertices)
+            for k in range(renderer._slots):
+                key = f"mesh_{k}"
+                if k < n and faces[k].shape[0] > 0:
+                    v = vertices[k]
+                    if sx != 1.0:
+                        v = v * mi.TensorXf([sx, 1.0, 1.0])  # exact for fx != fy, see module doc
+                    params[f"{key}.vertex_positions"] = dr.ravel(v)
+                    params[f"{key}.faces"] = mi.UInt32(dr.ravel(faces[k]))
+                else:
+                    params[f"{key}.vertex_positions"] = mi.Float([c for p in _HIDDEN_TRIANGLE for c in p])
+                    params[f"{key}.faces"] = mi.UInt32([0, 1, 2])
+            images = []
+            for p in range(renderer.num_passes):
+                for k in range(renderer._slots):
+                    colour = [0.0, 0.0, 0.0]
+                    c = labels[k] - 3 * p if k < n else -1
+                    if 0 <= c < 3:
+                        colour[c] = 1.0
+                    params[f"mesh_{k}.emitter.radiance.value"] = mi.Color3f(*colour)
+                params.update()
+                images.append(mi.render(renderer._scene, params, spp=spp, seed=seed + 2 * p, seed_grad=seed + 2 * p + 1))
+            return tuple(images)
+
+        return render_drjit
+
+    # ----------------------------------------------------------------- public
+    def _check(self, meshes: list[MeshInput]) -> None:
+        if not meshes:
+            raise ValueError("render() needs at least one mesh")
+        for i, m in enumerate(meshes):
+            if m.vertices.ndim != 2 or m.vertices.shape[-1] != 3:
+                raise ValueError(f"mesh {i}: vertices must be (V, 3), got {tuple(m.vertices.shape)}")
+            if m.faces.ndim != 2 or m.faces.shape[-1] != 3:
+                raise ValueError(f"mesh {i}: faces must be (F, 3), got {tuple(m.faces.shape)}")
+            if not 0 <= int(m.label) < self.num_classes:
+                raise ValueError(f"mesh {i}: label {m.label} outside [0, {self.num_classes})")
+            if m.faces.numel() and (int(m.faces.max()) >= m.vertices.shape[0] or int(m.faces.min()) < 0):
+                raise ValueError(f"mesh {i}: face indices outside [0, {m.vertices.shape[0]})")
+            if not torch.isfinite(m.vertices).all():
+                raise ValueError(f"mesh {i}: vertices contain NaN or Inf")
+
+    def render(self, meshes: list[MeshInput], seed: int = 0, spp: int | None = None) -> torch.Tensor:
+        """Differentiable soft masks.
+
+        Args:
+            meshes: the meshes to draw, in any order (visibility decides occlusion).
+            seed: sampler seed of the primal pass; the gradient pass uses ``seed + 1``.
+                Vary it between optimisation steps to decorrelate the noise.
+            spp: samples per pixel; default: the renderer's ``spp``.
+
+        Returns:
+            (H, W, C) float32 tensor in [0, 1] on the vertices' device, differentiable
+            w.r.t. every ``MeshInput.vertices`` that requires grad.
+        """
+        self._check(meshes)
+        self._ensure_slots(len(meshes))
+        device = meshes[0].vertices.device
+        verts = [m.vertices.to(torch.float32).contiguous() for m in meshes]
+        faces = [m.faces.to(torch.int32).contiguous() for m in meshes]
+        labels = [int(m.label) for m in meshes]
+        images = self._wrapped(verts, faces, labels, int(spp or self.spp), int(seed) * 4)
+        out = torch.cat([im.to(device) for im in images], dim=-1)[..., : self.num_classes]
+        return out.clamp(0.0, 1.0) if not out.requires_grad else out
+
+    @torch.no_grad()
+    def render_target(self, meshes: list[MeshInput], spp: int = 64, seed: int = 12345) -> torch.Tensor:
+        """Non-differentiable high-spp masks, e.g. to make targets: (H, W, C) in [0, 1]."""
+        meshes = [MeshInput(m.vertices.detach(), m.faces, m.label) for m in meshes]
+        return self.render(meshes, seed=seed, spp=spp).clamp(0.0, 1.0)
+
+
+def soft_iou_loss(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None,
+                  eps: float = 1e-6) -> torch.Tensor:
+    """Per-class soft IoU loss, 1 - sum(p t) / sum(p + t - p t), averaged over classes.
+
+    Args:
+        pred: (H, W, C) soft masks in [0, 1].
+        target: (H, W, C) target masks in [0, 1].
+        weights: optional (C,) class weights; classes absent from both images get
+            weight 0 automatically.
+
+    Returns:
+        scalar tensor.
+    """
+    if pred.shape != target.shape:
+        raise ValueError(f"pred {tuple(pred.shape)} and target {tuple(target.shape)} differ in shape")
+    inter = (pred * target).sum(dim=(0, 1))
+    union = (pred + target - pred * target).sum(dim=(0, 1))
+    iou = inter / (union + eps)
+    present = (union > eps).to(pred.dtype)
+    w = present if weights is None else present * weights.to(pred)
+    return ((1.0 - iou) * w).sum() / w.sum().clamp_min(eps)
+
+
+def iou_per_class(pred: torch.Tensor, target: torch.Tensor, threshold: float = 0.5) -> torch.Tensor:
+    """Hard IoU per class of binarised (H, W, C) masks; NaN for a class absent from both."""
+    p = pred > threshold
+    t = target > threshold
+    inter = (p & t).sum(dim=(0, 1)).double()
+    union = (p | t).sum(dim=(0, 1)).double()
+    return torch.where(union > 0, inter / union.clamp_min(1), torch.full_like(union, float("nan")))
