@@ -11,18 +11,22 @@ import os
 import sys
 
 
-def _cmd_doctor(args) -> int:
-    from fitting.doctor import run_doctor
-
-    return run_doctor()
+# Each module below defines ``register(subparsers)`` adding its subcommands; the
+# modules import their heavy dependencies inside the command functions, so
+# ``dig --help`` stays fast.
+COMMAND_MODULES = (
+    "fitting.doctor",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
+    import importlib
+
     p = argparse.ArgumentParser(prog="dig", description="DIG: fit bodies and implicit garments to segmented photos.")
     p.add_argument("-v", "--verbose", action="store_true", help="log progress details")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    d = sub.add_parser("doctor", help="report the renderer, LLVM, body models, weights and a timed test render")
-    d.set_defaults(func=_cmd_doctor)
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
     return p
 
 

@@ -67,3 +67,9 @@ def run_doctor(out=print) -> int:
     out(f"64x64 differentiable render (forward+backward): first {first * 1000:.0f} ms, then {median * 1000:.0f} ms; "
         f"|dL/dt| = {g:.3g} ({'ok' if ok else 'NO GRADIENT'})")
     return 0 if ok else 1
+
+
+def register(sub) -> None:
+    """Add ``dig doctor`` to the CLI."""
+    d = sub.add_parser("doctor", help="report the renderer, LLVM, body models, weights and a timed test render")
+    d.set_defaults(func=lambda args: run_doctor())
