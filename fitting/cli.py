@@ -16,6 +16,7 @@ import sys
 # ``dig --help`` stays fast.
 COMMAND_MODULES = (
     "fitting.doctor",
+    "dig_models.commands",
 )
 
 
