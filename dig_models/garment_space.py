@@ -1,0 +1,94 @@
+"""The fixed normalisation between canonical body space (metres) and the garment SDF's [-1, 1]³.
+
+The garment SDF f_Θ(x, z) works on coordinates normalised to [-1, 1]³ (paper Sec. 3.1). The
+mapping is **one per garment class, not one per garment**, so that a single latent space
+covers every garment of a class and fitting knows where a latent's surface lies on the body:
+
+    x_n = (x − center) / scale,        x = center + scale · x_n        (isotropic: SDF values
+                                                                          scale by ``scale`` too)
+
+The constants come from the canonical mean Anny body (β = 0, θ = 0: the A-pose with the legs
+apart, y up, facing +z, pelvis at the origin), measured once:
+
+* wrists at x = ±0.52 m, y = 0.20 m; shoulders y ≈ 0.42 m; neck y ≈ 0.51–0.56 m;
+* ankles at x = ±0.34 m, y = −0.77 m; hips y ≈ 0; the body spans z ∈ [−0.10, 0.32] m.
+
+``upper`` (t-shirts, shirts, tank tops) covers the torso and both arms to the wrists with
+≥ 5 cm to spare: center (0, 0.15, 0.05), scale 0.62 → x ∈ [−0.62, 0.62], y ∈ [−0.47, 0.77].
+``lower`` (trousers, shorts) covers the waist to the ankles and both legs: center
+(0, −0.30, 0.05), scale 0.62 → y ∈ [−0.92, 0.32]. With both scales 0.62 m, a 256³ grid over
+[-1, 1]³ has a step of 2·0.62/255 ≈ 4.9 mm.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+@dataclass(frozen=True)
+class GarmentSpace:
+    """Normalisation of one garment class: ``x_n = (x − center) / scale``.
+
+    Attributes:
+        center: (3,) metres, canonical body frame.
+        scale: metres per normalised unit (half the cube's side).
+    """
+
+    center: tuple[float, float, float]
+    scale: float
+
+    def grid_step(self, resolution: int) -> float:
+        """Metres between the nodes of a ``resolution``³ grid over [-1, 1]³."""
+        return 2.0 * self.scale / (resolution - 1)
+
+
+GARMENT_SPACES: dict[str, GarmentSpace] = {
+    "upper": GarmentSpace(center=(0.0, 0.15, 0.05), scale=0.62),
+    "lower": GarmentSpace(center=(0.0, -0.30, 0.05), scale=0.62),
+}
+GARMENT_CLASSES = tuple(GARMENT_SPACES)
+
+
+def garment_space(garment_class: str) -> GarmentSpace:
+    """The :class:`GarmentSpace` of ``'upper'`` or ``'lower'``."""
+    try:
+        return GARMENT_SPACES[garment_class]
+    except KeyError:
+        raise ValueError(f"unknown garment class {garment_class!r}; expected one of {', '.join(GARMENT_CLASSES)}") from None
+
+
+def _center(points, gs: GarmentSpace):
+    if isinstance(points, torch.Tensor):
+        return torch.tensor(gs.center, dtype=points.dtype, device=points.device)
+    return np.asarray(gs.center, dtype=np.asarray(points).dtype if np.asarray(points).dtype.kind == "f" else np.float64)
+
+
+def normalize(points, garment_class: str):
+    """Canonical metres → normalised [-1, 1]³ coordinates.
+
+    Args:
+        points: (..., 3) numpy array or torch tensor.
+        garment_class: ``'upper'`` or ``'lower'``.
+    Returns:
+        (..., 3) of the same type.
+    """
+    gs = garment_space(garment_class)
+    return (points - _center(points, gs)) / gs.scale
+
+
+def denormalize(points, garment_class: str):
+    """Normalised [-1, 1]³ coordinates → canonical metres; inverse of :func:`normalize`."""
+    gs = garment_space(garment_class)
+    return points * gs.scale + _center(points, gs)
+
+
+def check_fits(points, garment_class: str, margin: float = 0.02, name: str = "garment") -> None:
+    """Raise ValueError unless every point lies in [-1 + margin, 1 − margin]³ once normalised."""
+    p = np.asarray(points.detach().cpu().numpy() if isinstance(points, torch.Tensor) else points)
+    n = normalize(p.astype(np.float64), garment_class)
+    worst = float(np.abs(n).max()) if n.size else 0.0
+    if worst > 1.0 - margin:
+        raise ValueError(f"{name}: reaches {worst:.3f} in normalised {garment_class} space "
+                         f"(limit {1.0 - margin:.3f}); it does not fit the fixed {garment_class} cube")
