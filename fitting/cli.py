@@ -17,6 +17,7 @@ import sys
 COMMAND_MODULES = (
     "fitting.doctor",
     "dig_models.commands",
+    "data.preprocess_commands",
 )
 
 
