@@ -127,6 +127,7 @@ def preprocess_sequence(seq: Path, opts: dict) -> dict:
     os.replace(tmp, seq / "skin_targets.npz")
     return {
         "class": cls, "ir_initial_percent": res.ir_initial, "ir_clean_percent": res.ir_clean,
+        "ir_push_only_percent": res.ir_push_only,
         "initial_vertices": int(len(res.initial_vertices)), "initial_faces": int(len(res.initial_faces)),
         "moved_vertices": int(res.moved.sum()), "grid_points_evaluated": int(res.grid_points_evaluated),
         "skin_points": int(len(pts)), "resolution": cfg.resolution, "epsilon_m": cfg.epsilon, "mu_m": cfg.mu,

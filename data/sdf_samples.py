@@ -9,7 +9,8 @@ Pipeline, all in the garment class's normalised [-1, 1]³ (:mod:`dig_models.garm
    cubes, because no grid edge that crosses the surface touches them.
 2. Marching cubes → M_initial, a watertight shell of thickness 2ε around G.
 3. Every M_initial vertex with a negative body SDF moves to v_c + μ·n_vc (v_c the closest body
-   vertex, n_vc its normal) → M_clean. ``push_to='surface'`` uses the closest body *surface
+   vertex, n_vc its normal) → M_clean. Vertices outside but closer than μ move too (an addition
+   to the paper: otherwise faces between moved and unmoved vertices can still cut the body). ``push_to='surface'`` uses the closest body *surface
    point* and its interpolated normal instead (a finer variant, not the paper's).
 4. X_s: points on M_clean with their face normals. X_v: uniform points in [-1, 1]³ plus
    near-surface points (surface samples + Gaussian noise), with their signed distance to
@@ -42,6 +43,8 @@ class SdfSampleConfig:
         epsilon: ε, half the shell thickness; must exceed the grid step. (Default: 0.010)
         mu: μ, how far outside the body pushed vertices land. (Default: 0.002)
         push_to: ``'vertex'`` (paper: closest body vertex) or ``'surface'``. (Default: 'vertex')
+        cleanup_rounds: passes that push out faces still inside after the push (see
+            :func:`push_out_of_body`); 0 is the paper's method alone. (Default: 5)
         block: coarse block size in grid nodes. (Default: 8)
         n_surface: |X_s|. (Default: 50,000)
         n_uniform: uniform points of X_v. (Default: 25,000)
@@ -54,6 +57,7 @@ class SdfSampleConfig:
     epsilon: float = 0.010
     mu: float = 0.002
     push_to: str = "vertex"
+    cleanup_rounds: int = 5
     block: int = 8
     n_surface: int = 50_000
     n_uniform: int = 25_000
@@ -71,6 +75,7 @@ class ShellResult:
         clean_vertices: (Vi, 3) float32 M_clean (same faces as M_initial).
         moved: (Vi,) bool, the vertices pushed out of the body.
         ir_initial, ir_clean: interpenetration ratios in %.
+        ir_push_only: IR after the paper's push alone, without the clean-up passes.
         samples, samples_noproc: :func:`sample_sdf` dicts for M_clean and M_initial.
         grid_points_evaluated: how many grid nodes the coarse-to-fine pass evaluated.
     """
@@ -84,6 +89,7 @@ class ShellResult:
     samples: dict = field(repr=False)
     samples_noproc: dict = field(repr=False)
     grid_points_evaluated: int = 0
+    ir_push_only: float = float("nan")
 
 
 def shell_distance_grid(garment: MeshQuery, resolution: int, epsilon: float, block: int = 8) -> tuple[np.ndarray, int]:
@@ -143,20 +149,25 @@ def marching_cubes_shell(vol: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
-def push_out_of_body(vertices: np.ndarray, body: MeshQuery, body_normals: np.ndarray, mu: float,
-                     push_to: str = "vertex") -> tuple[np.ndarray, np.ndarray]:
-    """Move every vertex inside the body to v_c + μ·n_vc.
+def push_out_of_body(vertices: np.ndarray, faces: np.ndarray, body: MeshQuery, body_normals: np.ndarray, mu: float,
+                     push_to: str = "vertex", rounds: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Move every vertex inside the body (or closer to it than μ) to v_c + μ·n_vc.
 
     Args:
-        vertices: (V, 3) shell vertices (same frame and units as ``body``).
+        vertices: (V, 3) shell vertices (same frame and units as ``body``); faces (F, 3).
         body: query structure of the watertight body.
         body_normals: (Vb, 3) unit vertex normals of the body.
         mu: offset μ along the normal.
         push_to: ``'vertex'`` (closest body vertex, the paper) or ``'surface'`` (closest surface point).
+        rounds: clean-up passes after the push (an addition to the paper): a face whose centroid
+            is still inside the body (a large face over a curved body, on coarse grids) has its
+            vertices moved out along the body normal by the centroid's depth + μ.
     Returns:
         (V, 3) float32 new vertices and (V,) bool mask of the moved ones.
     """
-    inside = body.contains(vertices)
+    # the paper moves the vertices with a negative body SDF; those closer than μ move too, so that
+    # a face joining a moved vertex (at μ) to an unmoved one cannot dip into the body
+    inside = body.signed_distance(vertices) < mu
     out = np.array(vertices, dtype=np.float32, copy=True)
     if not inside.any():
         return out, inside
@@ -173,7 +184,25 @@ def push_out_of_body(vertices: np.ndarray, body: MeshQuery, body_normals: np.nda
         out[inside] = c.point + mu * n
     else:
         raise ValueError(f"push_to must be 'vertex' or 'surface', got {push_to!r}")
-    return out, inside
+    moved = inside.copy()
+    f = np.asarray(faces, dtype=np.int64)
+    for _ in range(rounds):
+        c = body.closest(out[f].mean(axis=1), sign="winding")
+        bad = c.sign < 0
+        if not bad.any():
+            break
+        n = np.einsum("nk,nkd->nd", c.bary[bad], body_normals[body.faces[c.face[bad]]])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        shift = n * (c.distance[bad] + mu)[:, None]
+        acc = np.zeros_like(out, dtype=np.float64)
+        cnt = np.zeros(len(out))
+        for k in range(3):
+            np.add.at(acc, f[bad, k], shift)
+            np.add.at(cnt, f[bad, k], 1.0)
+        hit = cnt > 0
+        out[hit] += (acc[hit] / cnt[hit, None]).astype(np.float32)
+        moved |= hit
+    return out, moved
 
 
 def sample_sdf(vertices: np.ndarray, faces: np.ndarray, cfg: SdfSampleConfig, scale: float, seed: int) -> dict:
@@ -252,12 +281,15 @@ def preprocess_garment(vertices, faces, garment_class: str, body_vertices, body_
     del vol  # 64 MB at 256³
     bv = normalize(np.asarray(body_vertices, dtype=np.float64), garment_class).astype(np.float32)
     body = MeshQuery(bv, body_faces)
-    clean, moved = push_out_of_body(mv, body, vertex_normals(bv, body.faces), mu, cfg.push_to)
+    clean, moved = push_out_of_body(mv, mf, body, vertex_normals(bv, body.faces), mu, cfg.push_to, cfg.cleanup_rounds)
     ir0 = interpenetration_ratio(mv, mf, body)
     ir1 = interpenetration_ratio(clean, mf, body)
+    # the paper's push alone (no clean-up passes), reported for comparison
+    ir_push = ir1 if cfg.cleanup_rounds == 0 else interpenetration_ratio(
+        push_out_of_body(mv, mf, body, vertex_normals(bv, body.faces), mu, cfg.push_to, 0)[0], mf, body)
     return ShellResult(
         initial_vertices=mv, initial_faces=mf, clean_vertices=clean, moved=moved,
-        ir_initial=ir0, ir_clean=ir1,
+        ir_initial=ir0, ir_clean=ir1, ir_push_only=ir_push,
         samples=sample_sdf(clean, mf, cfg, gs.scale, cfg.seed),
         samples_noproc=sample_sdf(mv, mf, cfg, gs.scale, cfg.seed),
         grid_points_evaluated=evaluated,
