@@ -223,7 +223,7 @@ def joints_from_pose(pose: torch.Tensor, canonical_joints: torch.Tensor, canonic
     Returns:
         (B, J, 3) joints with the root at the origin.
     """
-    r = roma.rotvec_to_rotmat(pose) if pose.shape[-1] == 3 else pose
+    r = pose if pose.ndim == 4 else roma.rotvec_to_rotmat(pose)
     cj = canonical_joints.to(r.dtype).expand(r.shape[0], -1, -1)
     c = canonical_rot.to(r.dtype)
     p_world, p_canon, q, x = [], [], [], []

@@ -1,0 +1,287 @@
+"""Training of the pose prior (:mod:`dig_models.pose_prior`) and ``dig train pose-prior``.
+
+Data: a directory of CMU MotionBuilder-friendly BVH files (retargeted onto Anny ``cmu_mb``
+by :mod:`data.poses`) or of AMASS ``.npz`` sequences (SMPL, with ``--body smpl:PATH``).
+Subjects whose number is a multiple of 7 are held out (:func:`data.poses.split_corpus`);
+the training set is doubled by left/right mirroring, and each batch's *inputs* get a few
+degrees of rotation noise (a denoising VAE generalises better from a small corpus).
+
+Loss per batch (VPoser's terms): rotation-matrix MSE + geodesic angle + joint-position
+error of the decoded pose through the body's kinematics + KL(q(z|θ) ‖ N(0, I)).
+Checkpoints (model, optimiser, RNG, epoch) are written atomically every few epochs;
+``--resume`` continues from one.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PosePriorTrainConfig:
+    """Training hyper-parameters.
+
+    Attributes:
+        epochs: passes over the (mirrored) training set. (Default: 400)
+        batch_size: (Default: 64)
+        lr: Adam learning rate, cosine-decayed to 5 % over the run. (Default: 1e-3)
+        weight_decay: AdamW weight decay. (Default: 1e-4)
+        w_rotmat, w_geodesic, w_joints, w_kl: loss weights (joints in metres).
+        input_noise_deg: std of the rotation noise added to the encoder's inputs. (Default: 3)
+        seed: RNG seed. (Default: 0)
+        checkpoint_every: epochs between checkpoints. (Default: 25)
+    """
+
+    epochs: int = 400
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    w_rotmat: float = 1.0
+    w_geodesic: float = 1.0
+    w_joints: float = 10.0
+    w_kl: float = 5e-3
+    input_noise_deg: float = 3.0
+    seed: int = 0
+    checkpoint_every: int = 25
+
+
+# ---------------------------------------------------------------------- data
+def load_corpus(poses_dir: str | Path, body):
+    """BVH or AMASS corpus in ``poses_dir`` for ``body`` → PoseCorpus."""
+    from data.poses import load_amass_corpus, load_bvh_corpus
+
+    poses_dir = Path(poses_dir)
+    if not poses_dir.is_dir():
+        raise FileNotFoundError(f"{poses_dir}: pose directory not found (pass --poses or set DIG_POSES_DIR)")
+    if any(poses_dir.glob("*.bvh")):
+        if body.name != "anny":
+            raise ValueError(f"{poses_dir}: BVH retargeting targets Anny's cmu_mb rig, not body {body.name!r}")
+        return load_bvh_corpus(poses_dir, body)
+    if any(poses_dir.rglob("*.npz")):
+        if body.num_joints != 24:
+            raise ValueError(f"{poses_dir}: AMASS npz holds SMPL poses; pass --body smpl:PATH (got {body.name})")
+        return load_amass_corpus(poses_dir, tuple(body.joint_names))
+    raise FileNotFoundError(f"{poses_dir}: no .bvh files and no AMASS .npz files")
+
+
+def prepare(corpus):
+    """(train poses with mirror images, held-out corpus)."""
+    from data.poses import mirror_pose, split_corpus
+
+    train, held = split_corpus(corpus)
+    if len(train.poses) == 0:
+        raise ValueError("the training split is empty (every subject is held out)")
+    x = train.poses.clone()
+    x[:, 0] = 0.0  # the prior models the body without the root
+    return torch.cat([x, mirror_pose(x, corpus.joint_names)]), held
+
+
+# ---------------------------------------------------------------------- losses
+def _perturb(rot: torch.Tensor, std_rad: float, gen: torch.Generator) -> torch.Tensor:
+    import roma
+
+    noise = torch.randn(*rot.shape[:-2], 3, generator=gen, dtype=rot.dtype) * std_rad
+    return roma.rotvec_to_rotmat(noise) @ rot
+
+
+def vae_losses(prior, rot: torch.Tensor, kin, cfg: PosePriorTrainConfig, gen: torch.Generator | None):
+    """Loss terms for a batch of (B, J, 3, 3) target poses.
+
+    Args:
+        kin: (canonical_joints (J, 3), canonical_rot (J, 3, 3), parents) for joint positions.
+        gen: generator for the input noise and the reparametrisation; None: no noise, z = μ.
+
+    Returns:
+        dict of scalar tensors: rotmat, geodesic (rad), joints (m), kl, total.
+    """
+    import roma
+
+    from data.poses import joints_from_pose
+
+    x = rot if gen is None or cfg.input_noise_deg <= 0 else _perturb(rot, math.radians(cfg.input_noise_deg), gen)
+    mu, std = prior.encode(x)
+    if gen is None:
+        z = mu
+    else:
+        z = mu + std * torch.randn(mu.shape, generator=gen, dtype=mu.dtype)
+    out = prior.decode_rotmat(z)
+    body_t, body_o = rot[:, 1:], out[:, 1:]
+    rotmat = ((body_o - body_t) ** 2).sum((-1, -2)).mean()
+    # clamp below asin's pole at 180° (an infinite gradient there turned a run into NaN)
+    geo = roma.rotmat_geodesic_distance(body_o, body_t, clamping=1.0 - 1e-6).mean()
+    cj, cr, parents = kin
+    j_t = joints_from_pose(rot, cj, cr, parents)
+    j_o = joints_from_pose(out, cj, cr, parents)
+    joints = (j_o - j_t).norm(dim=-1).mean()
+    kl = (0.5 * (mu**2 + std**2 - 1.0) - torch.log(std)).sum(-1).mean()
+    total = cfg.w_rotmat * rotmat + cfg.w_geodesic * geo + cfg.w_joints * joints + cfg.w_kl * kl
+    return {"rotmat": rotmat, "geodesic": geo, "joints": joints, "kl": kl, "total": total}
+
+
+# ---------------------------------------------------------------------- evaluation
+@torch.no_grad()
+def evaluate(prior, held_poses: torch.Tensor, seed: int = 0, num_random: int = 1000) -> dict:
+    """Held-out figures: reconstruction error (degrees) and energy vs random poses.
+
+    Returns:
+        dict with ``recon_deg_mean`` (mean over poses and body joints of the geodesic angle
+        between θ and decode(μ_enc(θ))), ``recon_deg_median``, ``recon_deg_p95`` (per pose
+        means), ``energy_heldout_median``, and for random joint-angle poses with joint angles
+        up to 90° and 45°, ``energy_random{90,45}_median`` and ``frac_lower{90,45}`` — the
+        fraction of (held-out, random) pairs in which the held-out pose has the lower energy
+        (``..._latent_only``: the same with VPoser's ‖μ‖² alone).
+    """
+    from dig_models.pose_prior import geodesic_degrees, random_joint_angle_poses
+
+    prior = prior.eval()
+    x = held_poses.clone().float()
+    x[:, 0] = 0.0
+    err = geodesic_degrees(prior.reconstruct(x), x)[:, 1:]
+    per_pose = err.mean(1)
+    e_held = prior.energy(x)
+    lat_held = prior.latent_energy(x)
+    out = {"num_heldout": int(len(x)), "recon_deg_mean": float(err.mean()),
+           "recon_deg_median": float(per_pose.median()), "recon_deg_p95": float(per_pose.quantile(0.95)),
+           "energy_heldout_median": float(e_held.median())}
+    gen = torch.Generator().manual_seed(seed)
+    for deg in (90, 45):
+        rnd = random_joint_angle_poses(num_random, x.shape[1], math.radians(deg), gen)
+        e_rnd = prior.energy(rnd)
+        out[f"energy_random{deg}_median"] = float(e_rnd.median())
+        out[f"frac_lower{deg}"] = float((e_held[:, None] < e_rnd[None, :]).float().mean())
+        lat_rnd = prior.latent_energy(rnd)
+        out[f"frac_lower{deg}_latent_only"] = float((lat_held[:, None] < lat_rnd[None, :]).float().mean())
+    return out
+
+
+# ---------------------------------------------------------------------- training
+def _atomic_save(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def train_pose_prior(train_poses: torch.Tensor, prior, kin, cfg: PosePriorTrainConfig,
+                     checkpoint: Path | None = None, resume: bool = False, progress: bool = True) -> dict:
+    """Train ``prior`` in place on (N, J, 3) poses; returns {'epochs', 'seconds', 'final_loss'}."""
+    from tqdm import tqdm
+
+    from dig_models.body.lbs import pose_to_rotmat
+
+    torch.manual_seed(cfg.seed)
+    rot_all = pose_to_rotmat(train_poses.float())
+    opt = torch.optim.AdamW(prior.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs, eta_min=0.05 * cfg.lr)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    start, seconds = 0, 0.0
+    if resume and checkpoint is not None and checkpoint.is_file():
+        try:
+            ck = torch.load(checkpoint, weights_only=False)
+        except Exception as e:  # a truncated or foreign file
+            raise ValueError(f"{checkpoint}: not a readable pose-prior checkpoint ({e})") from None
+        if ck.get("train_config") != asdict(cfg) or ck.get("prior_config") != asdict(prior.config):
+            raise ValueError(f"{checkpoint}: checkpoint was made with other settings; delete it or train without --resume")
+        prior.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["scheduler"])
+        gen.set_state(ck["generator"])
+        torch.set_rng_state(ck["torch_rng"])
+        start, seconds = ck["epoch"], ck["seconds"]
+        logger.info("resumed from %s at epoch %d", checkpoint, start)
+    n = len(rot_all)
+    last = float("nan")
+    bar = tqdm(range(start, cfg.epochs), desc="pose prior", unit="epoch", disable=not progress,
+               initial=start, total=cfg.epochs)
+    for epoch in bar:
+        t0 = time.perf_counter()
+        prior.train()
+        perm = torch.randperm(n, generator=gen)
+        total = 0.0
+        for i in range(0, n, cfg.batch_size):
+            idx = perm[i:i + cfg.batch_size]
+            loss = vae_losses(prior, rot_all[idx], kin, cfg, gen)
+            opt.zero_grad(set_to_none=True)
+            if not torch.isfinite(loss["total"]):
+                raise RuntimeError(f"pose prior training diverged at epoch {epoch} (loss {float(loss['total'])})")
+            loss["total"].backward()
+            torch.nn.utils.clip_grad_norm_(prior.parameters(), 5.0)
+            opt.step()
+            total += float(loss["total"].detach()) * len(idx)
+        sched.step()
+        last = total / n
+        seconds += time.perf_counter() - t0
+        bar.set_postfix(loss=f"{last:.4f}")
+        if checkpoint is not None and ((epoch + 1) % cfg.checkpoint_every == 0 or epoch + 1 == cfg.epochs):
+            _atomic_save({"model": prior.state_dict(), "optimizer": opt.state_dict(),
+                          "scheduler": sched.state_dict(), "generator": gen.get_state(),
+                          "torch_rng": torch.get_rng_state(), "epoch": epoch + 1, "seconds": seconds,
+                          "train_config": asdict(cfg), "prior_config": asdict(prior.config)}, checkpoint)
+    return {"epochs": cfg.epochs, "seconds": round(seconds, 1), "final_loss": last}
+
+
+def run_training(poses_dir: Path, body_spec: str, out: Path, cfg: PosePriorTrainConfig,
+                 hidden: int = 256, resume: bool = False, progress: bool = True, command: str = "") -> dict:
+    """Load data, train, evaluate on the held-out split, write weights (atomically)."""
+    from dig_models.body import load_body_model
+    from dig_models.pose_prior import PosePrior, PosePriorConfig, save_pose_prior
+    from data.poses import canonical_frames
+
+    torch.set_num_threads(1)  # the machine is shared; the model is small
+    body = load_body_model(body_spec)
+    corpus = load_corpus(poses_dir, body)
+    train, held = prepare(corpus)
+    _, cj = canonical_frames(body)
+    kin = (cj.float(), body.canonical_rotations.float(), list(body.parents))
+    prior = PosePrior(PosePriorConfig(tuple(body.joint_names), hidden=hidden, body=body_spec))
+    prior.set_input_statistics(train)
+    stats = train_pose_prior(train, prior, kin, cfg, out.with_name(out.name + ".ckpt"), resume, progress)
+    figures = evaluate(prior, held.poses, cfg.seed) if len(held.poses) else {}
+    info = {"command": command, "data": str(poses_dir), "body": body_spec,
+            "num_poses": len(corpus.poses), "num_train_with_mirror": len(train),
+            "heldout_subjects": sorted(set(held.subjects)), "train_config": asdict(cfg),
+            **stats, **figures}
+    save_pose_prior(prior, out, info)
+    return info
+
+
+# ---------------------------------------------------------------------- CLI
+def _cmd(args) -> int:
+    from data.poses import default_poses_dir
+    from dig_models.pose_prior import WEIGHTS_DIR
+
+    poses = Path(args.poses) if args.poses else default_poses_dir()
+    if args.out:
+        out = Path(args.out)
+    else:
+        out = WEIGHTS_DIR / ("cmu_mb.safetensors" if args.body.startswith("anny") else "smpl.safetensors")
+    if args.epochs is not None and args.epochs < 1:
+        raise ValueError(f"--epochs must be >= 1, got {args.epochs}")
+    cfg = PosePriorTrainConfig(**{k: v for k, v in (("epochs", args.epochs), ("seed", args.seed)) if v is not None})
+    command = "dig train pose-prior " + " ".join(sys.argv[3:]) if len(sys.argv) > 3 else "dig train pose-prior"
+    info = run_training(poses, args.body, out, cfg, hidden=args.hidden, resume=args.resume, command=command)
+    keys = ("num_poses", "seconds", "recon_deg_mean", "recon_deg_median", "frac_lower90", "frac_lower45")
+    print(json.dumps({"out": str(out), **{k: info[k] for k in keys if k in info}}, indent=1))
+    return 0
+
+
+def register_train(tsub) -> None:
+    """Add ``dig train pose-prior``."""
+    p = tsub.add_parser("pose-prior", help="train the VPoser-style pose prior on CMU BVH (Anny) or AMASS (SMPL)")
+    p.add_argument("--poses", help="BVH or AMASS npz directory (default: $DIG_POSES_DIR or ../shared/poses/cmu)")
+    p.add_argument("--body", default="anny", help="body model: 'anny' for BVH, 'smpl:PATH' for AMASS (default: anny)")
+    p.add_argument("--out", help="weights .safetensors (default: dig_models/weights/pose_prior/cmu_mb.safetensors)")
+    p.add_argument("--epochs", type=int, default=None, help=f"epochs (default: {PosePriorTrainConfig.epochs})")
+    p.add_argument("--seed", type=int, default=None, help="RNG seed (default: 0)")
+    p.add_argument("--hidden", type=int, default=256, help="MLP width (default: 256)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT.ckpt if it exists")
+    p.set_defaults(func=_cmd)
