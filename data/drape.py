@@ -1,0 +1,231 @@
+"""Physics draping of a canonical garment on a moving body with Newton (VBD cloth, CPU).
+
+Set-up (the one measured to work on these machines, see DESIGN.md): the body is a *mesh shape*
+collider whose warp mesh points are replaced and refit every frame; the garment is a cloth mesh
+(triangle FEM stretch + dihedral bending) solved with ``SolverVBD``; 8 substeps at 30 fps; soft
+contact ke = 1e4, μ = 0.3. The body-as-particles set-up (VBD self contact) is 100× slower: avoid it.
+
+A sequence is: ``settle_frames`` frames during which the body goes from the canonical mean body
+(β = 0, θ = 0, where the garment was made) to the target shape β and the first pose of the motion,
+then one recorded frame per motion pose. Each recorded frame is checked; frames where the solver
+blew up (NaN, an edge stretched beyond ``max_stretch``) or where more than ``max_inside`` of the
+garment vertices are inside the posed body are dropped and counted by reason.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+
+@dataclass(frozen=True)
+class DrapeConfig:
+    """Simulation settings (SI units).
+
+    Attributes:
+        fps: recorded frame rate; substeps: solver steps per frame; iterations: VBD iterations per step.
+        settle_frames: frames from the canonical body to (β, θ_first) before recording starts.
+        density: cloth areal density, kg/m² (cotton jersey ≈ 0.15–0.2).
+        tri_ke, tri_ka, tri_kd: membrane stretch / area stiffness and damping (Pa·m, Newton's units).
+        edge_ke, edge_kd: bending stiffness and damping.
+        particle_radius: cloth contact thickness (m).
+        contact_ke, contact_kd, contact_mu: soft contact stiffness, damping, friction.
+        contact_gap: detection slack of the collision pipeline on top of the radius (m).
+        max_stretch: an edge longer than this × its rest length means the solver blew up.
+        max_inside: a frame with more than this fraction of garment vertices inside the body is dropped.
+        collide_every_substep: re-detect contacts before each substep (else once per frame); cloth
+            that moves more than the contact gap within a frame otherwise passes into the body.
+    """
+
+    fps: int = 30
+    substeps: int = 8
+    iterations: int = 8
+    settle_frames: int = 15
+    density: float = 0.18
+    tri_ke: float = 1.0e4
+    tri_ka: float = 1.0e4
+    tri_kd: float = 1.0e-2
+    edge_ke: float = 5.0e-3
+    edge_kd: float = 1.0e-2
+    particle_radius: float = 0.004
+    contact_ke: float = 1.0e4
+    contact_kd: float = 1.0e-2
+    contact_mu: float = 0.3
+    contact_gap: float = 0.01
+    max_stretch: float = 4.0
+    max_inside: float = 0.02
+    collide_every_substep: bool = True
+
+
+@dataclass
+class DrapeResult:
+    """Recorded frames of one sequence (numpy).
+
+    Attributes:
+        garment_vertices: (T, N, 3) float32 kept frames, template topology.
+        betas: (T, B); pose: (T, J, 3); transl: (T, 3) — the body of each kept frame.
+        frame_index: (T,) index of each kept frame in the requested motion.
+        dropped: reason → count ('blowup', 'inside').
+        inside_fraction: (T,) fraction of garment vertices inside the body, per kept frame.
+        seconds_per_frame: wall time per simulated frame (settle frames included).
+    """
+
+    garment_vertices: np.ndarray
+    betas: np.ndarray
+    pose: np.ndarray
+    transl: np.ndarray
+    frame_index: np.ndarray
+    dropped: dict[str, int] = field(default_factory=dict)
+    inside_fraction: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    seconds_per_frame: float = 0.0
+
+
+def procedural_motion(num_frames: int, seed: int, joint_names: list[str], amplitude: float = 0.5,
+                      fps: int = 30) -> torch.Tensor:
+    """A simple seeded motion for tests and for when no pose corpus is available.
+
+    Sinusoidal swings (±``amplitude`` rad) of the shoulders, elbows, hips and knees with random
+    phases and frequencies of 0.5–1 Hz, starting from the canonical pose.
+
+    Returns:
+        (num_frames, J, 3) float32 axis-angle poses θ.
+    """
+    rng = np.random.default_rng(seed)
+    pose = np.zeros((num_frames, len(joint_names), 3), dtype=np.float32)
+    t = np.arange(1, num_frames + 1) / fps
+    # (joint, axis): arms swing forward/back (x) and up/down (z); legs forward/back (x); elbows/knees bend
+    dofs = [("LeftArm", 0), ("LeftArm", 2), ("RightArm", 0), ("RightArm", 2), ("LeftForeArm", 1),
+            ("RightForeArm", 1), ("LeftUpLeg", 0), ("RightUpLeg", 0), ("LeftLeg", 0), ("RightLeg", 0),
+            ("Spine", 1)]
+    for name, axis in dofs:
+        if name not in joint_names:
+            continue
+        f, ph = rng.uniform(0.5, 1.0), rng.uniform(0, 2 * np.pi)
+        a = amplitude * rng.uniform(0.5, 1.0)
+        # sin(ph)-offset keeps the first frame at the canonical pose
+        pose[:, joint_names.index(name), axis] = a * (np.sin(2 * np.pi * f * t + ph) - np.sin(ph))
+    if "LeftLeg" in joint_names:  # knees only bend one way
+        for n in ("LeftLeg", "RightLeg"):
+            pose[:, joint_names.index(n), 0] = np.abs(pose[:, joint_names.index(n), 0])
+    return torch.from_numpy(pose)
+
+
+def random_betas(seed: int, num_betas: int = 6, std: float = 0.8, clip: float = 1.5) -> torch.Tensor:
+    """(num_betas,) a random body shape: N(0, std²) clipped to ±clip."""
+    rng = np.random.default_rng(seed)
+    return torch.from_numpy(np.clip(rng.normal(0.0, std, num_betas), -clip, clip).astype(np.float32))
+
+
+def _settle_schedule(betas: torch.Tensor, first_pose: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Body parameters for the settle frames: smooth-step from (0, 0) to (β, θ_first).
+
+    Scaling an axis-angle vector from 0 is a geodesic from the identity, so this is a proper
+    rotation interpolation for every joint.
+    """
+    s = torch.linspace(0, 1, n + 1)[1:]
+    s = s * s * (3 - 2 * s)
+    return s[:, None] * betas[None], s[:, None, None] * first_pose[None]
+
+
+def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, body, betas: torch.Tensor,
+                   poses: torch.Tensor, cfg: DrapeConfig = DrapeConfig(), progress=None) -> DrapeResult:
+    """Drape a canonical garment while the body changes shape, then moves through ``poses``.
+
+    Args:
+        template_vertices: (N, 3) garment on the canonical mean body; template_faces: (F, 3).
+        body: a :class:`dig_models.body.BodyModel` (canonical frame conventions).
+        betas: (B,) target body shape.
+        poses: (T, J, 3) axis-angle motion; frame t of the result is recorded at poses[t].
+        cfg: simulation settings.
+        progress: optional callable(frames_done) called after each simulated frame.
+
+    Returns:
+        :class:`DrapeResult` with the kept frames (transl is zero: the pelvis stays at the origin).
+    """
+    import newton
+    import warp as wp
+
+    from data.mesh_queries import MeshQuery
+
+    T = int(poses.shape[0])
+    settle_b, settle_p = _settle_schedule(betas.float(), poses[0].float(), cfg.settle_frames)
+    all_b = torch.cat([settle_b, betas.float()[None].expand(T, -1)])
+    all_p = torch.cat([settle_p, poses.float()])
+    with torch.no_grad():
+        body_verts = body(all_b, all_p, torch.zeros(len(all_b), 3)).vertices.numpy().astype(np.float32)
+        rest = body().vertices[0].numpy().astype(np.float32)
+    faces_b = body.faces.numpy().astype(np.int32)
+
+    builder = newton.ModelBuilder(up_axis=newton.Axis.Y, gravity=(0.0, -9.81, 0.0))
+    body_mesh = newton.Mesh(rest, faces_b.ravel())
+    builder.add_shape_mesh(body=-1, mesh=body_mesh)
+    tv = np.asarray(template_vertices, dtype=np.float32)
+    tf = np.asarray(template_faces, dtype=np.int32)
+    builder.add_cloth_mesh(pos=wp.vec3(0.0, 0.0, 0.0), rot=wp.quat_identity(), scale=1.0, vel=wp.vec3(0.0, 0.0, 0.0),
+                           vertices=[wp.vec3(*p) for p in tv], indices=tf.ravel().tolist(), density=cfg.density,
+                           tri_ke=cfg.tri_ke, tri_ka=cfg.tri_ka, tri_kd=cfg.tri_kd, edge_ke=cfg.edge_ke,
+                           edge_kd=cfg.edge_kd, particle_radius=cfg.particle_radius)
+    builder.color()
+    model = builder.finalize(device="cpu")
+    model.soft_contact_ke = cfg.contact_ke
+    model.soft_contact_kd = cfg.contact_kd
+    model.soft_contact_mu = cfg.contact_mu
+    solver = newton.solvers.SolverVBD(model, iterations=cfg.iterations)
+    pipeline = newton.CollisionPipeline(model, soft_contact_gap=cfg.contact_gap)
+    contacts = pipeline.contacts()
+    s0, s1 = model.state(), model.state()
+    control = model.control()
+    dt = 1.0 / (cfg.fps * cfg.substeps)
+
+    from data.garments import edge_lengths
+
+    edges, rest_len = edge_lengths(tv, tf)
+    query = MeshQuery(rest, faces_b)
+    kept, kept_idx, inside_frac = [], [], []
+    dropped = {"blowup": 0, "inside": 0}
+    good_q = s0.particle_q.numpy().copy()
+    wm = body_mesh.mesh  # the warp mesh the collision pipeline reads
+    t0 = time.perf_counter()
+    for k in range(len(all_b)):
+        wm.points.assign(body_verts[k])
+        wm.refit()
+        for sub in range(cfg.substeps):
+            if sub == 0 or cfg.collide_every_substep:
+                pipeline.collide(s0, contacts)
+            s0.clear_forces()
+            solver.step(s0, s1, control, contacts, dt)
+            s0, s1 = s1, s0
+        q = s0.particle_q.numpy()
+        rec = k - cfg.settle_frames  # index in the motion, < 0 while settling
+        blown = (not np.isfinite(q).all()) or \
+            (np.linalg.norm(q[edges[:, 0]] - q[edges[:, 1]], axis=1) / rest_len).max() > cfg.max_stretch
+        if blown:
+            # restore the last good cloth at rest so the sequence can go on
+            s0.particle_q.assign(good_q)
+            s0.particle_qd.zero_()
+            if rec >= 0:
+                dropped["blowup"] += 1
+        else:
+            good_q = q.copy()
+            if rec >= 0:
+                query.update(body_verts[k])
+                frac = float(query.contains(q).mean())
+                if frac > cfg.max_inside:
+                    dropped["inside"] += 1
+                else:
+                    kept.append(q.astype(np.float32))
+                    kept_idx.append(rec)
+                    inside_frac.append(frac)
+        if progress is not None:
+            progress(k + 1)
+    spf = (time.perf_counter() - t0) / len(all_b)
+    idx = np.asarray(kept_idx, dtype=np.int64)
+    n = len(tv)
+    return DrapeResult(
+        garment_vertices=np.stack(kept) if kept else np.zeros((0, n, 3), np.float32),
+        betas=np.repeat(betas.numpy()[None].astype(np.float32), len(idx), 0),
+        pose=poses.numpy().astype(np.float32)[idx] if len(idx) else np.zeros((0,) + tuple(poses.shape[1:]), np.float32),
+        transl=np.zeros((len(idx), 3), np.float32), frame_index=idx, dropped=dropped,
+        inside_fraction=np.asarray(inside_frac, dtype=np.float32), seconds_per_frame=spf)
