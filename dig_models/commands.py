@@ -8,6 +8,7 @@ from __future__ import annotations
 import importlib
 
 TRAIN_MODULES: tuple[str, ...] = (
+    "dig_models.pose_prior_train",
 )
 
 

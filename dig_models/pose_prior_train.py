@@ -172,8 +172,19 @@ def _atomic_save(obj, path: Path) -> None:
 
 
 def train_pose_prior(train_poses: torch.Tensor, prior, kin, cfg: PosePriorTrainConfig,
-                     checkpoint: Path | None = None, resume: bool = False, progress: bool = True) -> dict:
-    """Train ``prior`` in place on (N, J, 3) poses; returns {'epochs', 'seconds', 'final_loss'}."""
+                     checkpoint: Path | None = None, resume: bool = False, progress: bool = True,
+                     stop_after: int | None = None) -> dict:
+    """Train ``prior`` in place on (N, J, 3) poses.
+
+    Args:
+        kin: (canonical_joints (J, 3), canonical_rot (J, 3, 3), parents) of the body.
+        checkpoint: checkpoint path, written every ``cfg.checkpoint_every`` epochs.
+        resume: continue from ``checkpoint`` if it exists (same settings required).
+        stop_after: stop after this many epochs in this call (as an interruption would).
+
+    Returns:
+        {'epochs', 'seconds', 'final_loss'}.
+    """
     from tqdm import tqdm
 
     from dig_models.body.lbs import pose_to_rotmat
@@ -203,6 +214,8 @@ def train_pose_prior(train_poses: torch.Tensor, prior, kin, cfg: PosePriorTrainC
     bar = tqdm(range(start, cfg.epochs), desc="pose prior", unit="epoch", disable=not progress,
                initial=start, total=cfg.epochs)
     for epoch in bar:
+        if stop_after is not None and epoch - start >= stop_after:
+            break
         t0 = time.perf_counter()
         prior.train()
         perm = torch.randperm(n, generator=gen)
@@ -226,6 +239,7 @@ def train_pose_prior(train_poses: torch.Tensor, prior, kin, cfg: PosePriorTrainC
                           "scheduler": sched.state_dict(), "generator": gen.get_state(),
                           "torch_rng": torch.get_rng_state(), "epoch": epoch + 1, "seconds": seconds,
                           "train_config": asdict(cfg), "prior_config": asdict(prior.config)}, checkpoint)
+    bar.close()
     return {"epochs": cfg.epochs, "seconds": round(seconds, 1), "final_loss": last}
 
 
