@@ -258,6 +258,7 @@ def run_training(poses_dir: Path, body_spec: str, out: Path, cfg: PosePriorTrain
     kin = (cj.float(), body.canonical_rotations.float(), list(body.parents))
     prior = PosePrior(PosePriorConfig(tuple(body.joint_names), hidden=hidden, body=body_spec))
     prior.set_input_statistics(train)
+    out.parent.mkdir(parents=True, exist_ok=True)
     stats = train_pose_prior(train, prior, kin, cfg, out.with_name(out.name + ".ckpt"), resume, progress)
     figures = evaluate(prior, held.poses, cfg.seed) if len(held.poses) else {}
     info = {"command": command, "data": str(poses_dir), "body": body_spec,
@@ -265,6 +266,9 @@ def run_training(poses_dir: Path, body_spec: str, out: Path, cfg: PosePriorTrain
             "heldout_subjects": sorted(set(held.subjects)), "train_config": asdict(cfg),
             **stats, **figures}
     save_pose_prior(prior, out, info)
+    ckpt = out.with_name(out.name + ".ckpt")
+    if ckpt.exists():  # finished: the checkpoint only served resuming (and must not ship with weights)
+        ckpt.unlink()
     return info
 
 
