@@ -125,3 +125,54 @@ def test_save_samples_atomic(tmp_path):
     z = np.load(tmp_path / "s.npz")
     assert str(z["garment_class"]) == "lower" and z["scale"] == pytest.approx(0.62)
     assert z["epsilon"] == pytest.approx(0.01 / 0.62)
+
+
+def _dataset(root, anny, classes=("upper", "upper")):
+    from data.cloth3d import write_obj
+
+    gv, gf = _torso_band(anny, 0.003)
+    for i, cls in enumerate(classes):
+        d = root / f"seq_{i:02d}"
+        d.mkdir(parents=True)
+        write_obj(d / "template.obj", gv, gf)
+        (d / "garment.json").write_text(f'{{"class": "{cls}"}}')
+        (d / "DONE").write_text("")
+    (root / "seq_99_unfinished").mkdir()  # no DONE: left alone
+    return root
+
+
+def test_preprocess_command_writes_and_resumes(anny, tmp_path, capsys):
+    from fitting.cli import main
+
+    root = _dataset(tmp_path / "ds", anny)
+    argv = ["preprocess", str(root), "--resolution", "48", "--epsilon", "0.035", "--skin-samples", "8"]
+    assert main(argv) == 0
+    import json
+
+    for s in ("seq_00", "seq_01"):
+        names = sorted(p.name for p in (root / s).iterdir())
+        assert names == sorted(["DONE", "garment.json", "template.obj", "preprocess.json", "sdf_samples.npz",
+                                "sdf_samples_noproc.npz", "skin_targets.npz", "mesh_initial.ply", "mesh_clean.ply"])
+        rec = json.loads((root / s / "preprocess.json").read_text())
+        assert rec["ir_initial_percent"] > 10 and rec["ir_clean_percent"] == 0.0
+    assert json.loads((root / "seq_01" / "preprocess.json").read_text())["copied_from"] == "seq_00"
+    assert list((root / "seq_99_unfinished").iterdir()) == []
+    z = np.load(root / "seq_00" / "skin_targets.npz")
+    np.testing.assert_allclose(z["weights"].sum(1), 1.0, atol=1e-5)
+    assert z["points"].shape[0] == int(z["n_template"] + z["n_surface"] + z["n_near"])
+    assert "M_clean mean 0.000%" in capsys.readouterr().out
+    # a second run finds everything done and rewrites nothing
+    mtime = (root / "seq_00" / "sdf_samples.npz").stat().st_mtime_ns
+    assert main(argv) == 0
+    assert "0 to do" in capsys.readouterr().err
+    assert (root / "seq_00" / "sdf_samples.npz").stat().st_mtime_ns == mtime
+
+
+def test_preprocess_command_bad_class(anny, tmp_path, capsys):
+    from fitting.cli import main
+
+    root = _dataset(tmp_path / "ds", anny, classes=("dress",))
+    assert main(["preprocess", str(root), "--resolution", "48", "--epsilon", "0.035"]) == 1
+    err = capsys.readouterr().err
+    assert "seq_00/garment.json" in err and "'dress'" in err
+    assert not (root / "seq_00" / "preprocess.json").exists() and not (root / "seq_00" / "sdf_samples.npz").exists()
