@@ -130,7 +130,8 @@ def _settle_schedule(betas: torch.Tensor, first_pose: torch.Tensor, n: int) -> t
 
 
 def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, body, betas: torch.Tensor,
-                   poses: torch.Tensor, cfg: DrapeConfig = DrapeConfig(), progress=None) -> DrapeResult:
+                   poses: torch.Tensor, cfg: DrapeConfig = DrapeConfig(), progress=None,
+                   rest_vertices: np.ndarray | None = None, pinned: np.ndarray | None = None) -> DrapeResult:
     """Drape a canonical garment while the body changes shape, then moves through ``poses``.
 
     Args:
@@ -140,6 +141,11 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
         poses: (T, J, 3) axis-angle motion; frame t of the result is recorded at poses[t].
         cfg: simulation settings.
         progress: optional callable(frames_done) called after each simulated frame.
+        rest_vertices: (N, 3) the cloth's rest shape when it differs from the template (an elastic
+            band); the simulation starts from the template.
+        pinned: (N,) bool vertices that move with the body instead of being simulated (a belt,
+            :func:`data.garments.belt_vertices`): skinned with the weights and shape displacement of
+            their closest body vertex, interpolated linearly over the substeps.
 
     Returns:
         :class:`DrapeResult` with the kept frames (transl is zero: the pelvis stays at the origin).
@@ -154,8 +160,20 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
     all_b = torch.cat([settle_b, betas.float()[None].expand(T, -1)])
     all_p = torch.cat([settle_p, poses.float()])
     with torch.no_grad():
-        body_verts = body(all_b, all_p, torch.zeros(len(all_b), 3)).vertices.numpy().astype(np.float32)
+        bo = body(all_b, all_p, torch.zeros(len(all_b), 3))
+        body_verts = bo.vertices.numpy().astype(np.float32)
         rest = body().vertices[0].numpy().astype(np.float32)
+        pin = np.zeros(len(template_vertices), bool) if pinned is None else np.asarray(pinned, bool)
+        pin_idx = np.flatnonzero(pin)
+        if len(pin_idx):
+            from scipy.spatial import cKDTree
+
+            near = cKDTree(rest).query(np.asarray(template_vertices)[pin_idx])[1]
+            x = torch.as_tensor(np.asarray(template_vertices)[pin_idx], dtype=torch.float32)
+            disp = body.shape_displacement(all_b)[:, near]  # (K, P, 3)
+            w = body.skinning_weights[near]
+            pin_path = torch.stack([body.skin((x + disp[k])[None], bo.transforms[k:k + 1], w)[0]
+                                    for k in range(len(all_b))]).numpy().astype(np.float32)
     faces_b = body.faces.numpy().astype(np.int32)
 
     builder = newton.ModelBuilder(up_axis=newton.Axis.Y, gravity=(0.0, -9.81, 0.0))
@@ -163,12 +181,19 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
     builder.add_shape_mesh(body=-1, mesh=body_mesh)
     tv = np.asarray(template_vertices, dtype=np.float32)
     tf = np.asarray(template_faces, dtype=np.int32)
+    rv = tv if rest_vertices is None else np.asarray(rest_vertices, dtype=np.float32)
+    if rv.shape != tv.shape:
+        raise ValueError(f"rest_vertices must have the template's shape {tv.shape}, got {rv.shape}")
     builder.add_cloth_mesh(pos=wp.vec3(0.0, 0.0, 0.0), rot=wp.quat_identity(), scale=1.0, vel=wp.vec3(0.0, 0.0, 0.0),
-                           vertices=[wp.vec3(*p) for p in tv], indices=tf.ravel().tolist(), density=cfg.density,
+                           vertices=[wp.vec3(*p) for p in rv], indices=tf.ravel().tolist(), density=cfg.density,
                            tri_ke=cfg.tri_ke, tri_ka=cfg.tri_ka, tri_kd=cfg.tri_kd, edge_ke=cfg.edge_ke,
                            edge_kd=cfg.edge_kd, particle_radius=cfg.particle_radius)
     builder.color()
     model = builder.finalize(device="cpu")
+    if len(pin_idx):
+        flags = model.particle_flags.numpy()
+        flags[pin_idx] &= ~int(newton.ParticleFlags.ACTIVE)
+        model.particle_flags = wp.array(flags, dtype=model.particle_flags.dtype, device="cpu")
     model.soft_contact_ke = cfg.contact_ke
     model.soft_contact_kd = cfg.contact_kd
     model.soft_contact_mu = cfg.contact_mu
@@ -176,12 +201,13 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
     pipeline = newton.CollisionPipeline(model, soft_contact_gap=cfg.contact_gap)
     contacts = pipeline.contacts()
     s0, s1 = model.state(), model.state()
+    s0.particle_q.assign(tv)  # start from the template even when the rest shape differs
     control = model.control()
     dt = 1.0 / (cfg.fps * cfg.substeps)
 
     from data.garments import edge_lengths
 
-    edges, rest_len = edge_lengths(tv, tf)
+    edges, rest_len = edge_lengths(rv, tf)
     query = MeshQuery(rest, faces_b)
     kept, kept_idx, inside_frac = [], [], []
     dropped = {"blowup": 0, "inside": 0}
@@ -192,6 +218,12 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
         wm.points.assign(body_verts[k])
         wm.refit()
         for sub in range(cfg.substeps):
+            if len(pin_idx):
+                a = (sub + 1) / cfg.substeps
+                prev = pin_path[k - 1] if k > 0 else tv[pin_idx]
+                q_now = s0.particle_q.numpy()
+                q_now[pin_idx] = (1 - a) * prev + a * pin_path[k]
+                s0.particle_q.assign(q_now)
             if sub == 0 or cfg.collide_every_substep:
                 pipeline.collide(s0, contacts)
             s0.clear_forces()

@@ -368,19 +368,21 @@ def make_garment(params: GarmentParams, cfg: GeneratorConfig = GeneratorConfig()
     return v, f
 
 
+def belt_vertices(vertices: np.ndarray, params: GarmentParams, height: float = 0.02) -> np.ndarray:
+    """(N,) bool: the waist band of a lower garment (its top ``height`` metres), held to the body.
+
+    Trousers stay up because an elastic or a belt grips the waist; the drape moves these vertices
+    with the body (skinned) instead of simulating them. Upper garments hang from the shoulders: none.
+    """
+    v = np.asarray(vertices)
+    if params.garment_class != "lower":
+        return np.zeros(len(v), dtype=bool)
+    return v[:, 1] > v[:, 1].max() - height
+
+
 def generate_set(n: int, seed: int, families: tuple[str, ...] = UPPER_FAMILIES + LOWER_FAMILIES) -> list[GarmentParams]:
     """``n`` garment parameter sets cycling through ``families``, seeds seed, seed+1, …"""
     return [sample_params(families[i % len(families)], seed + i) for i in range(n)]
-
-
-def save_obj(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> None:
-    """Write an OBJ atomically (temp name, then rename)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as fh:
-        fh.write("".join(f"v {x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in vertices))
-        fh.write("".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in faces))
-    os.replace(tmp, path)
 
 
 def params_to_json(params: GarmentParams) -> dict:
@@ -395,6 +397,8 @@ def params_from_json(d: dict) -> GarmentParams:
 def write_garments(n: int, out: str | Path, seed: int = 0) -> list[Path]:
     """`dig data garments`: write ``n`` garments as OBJs plus ``garments.json`` of their parameters."""
     from tqdm import tqdm
+
+    from data.formats.mesh import save_obj
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

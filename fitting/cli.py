@@ -18,6 +18,7 @@ COMMAND_MODULES = (
     "fitting.doctor",
     "dig_models.commands",
     "data.preprocess_commands",
+    "data.commands",
 )
 
 

@@ -1,0 +1,230 @@
+"""`dig data make`: the licence-free training set — procedural garments draped on moving bodies.
+
+The run is planned up front from the config (every sequence's garment, body shape and motion
+follow from the seed), so an interrupted run resumes with exactly the same plan: a sequence is
+written into ``DIR/.tmp_<id>/`` and renamed to ``DIR/<id>/`` once its ``DONE`` marker is in;
+completed sequences are skipped and half-written ones are redone. ``index.json`` lists the
+completed sequences in plan order and is rewritten (atomically) after each one.
+
+Splits: ``train`` sequences use training garments on motions of the training CMU subjects;
+``test_hard`` sequences use unseen garments on motions of the held-out subjects
+(:func:`data.poses.is_held_out`). TEST EASY is not stored: it is the last 10 % of the frames of
+each train sequence (:func:`test_easy_frames`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from data.drape import DrapeConfig, drape_sequence, procedural_motion, random_betas
+from data.formats import SequenceData, save_index, save_sequence
+from data.garments import (LOWER_FAMILIES, UPPER_FAMILIES, make_garment, params_to_json, sample_params,
+                           belt_vertices)
+
+DEFAULT_OUT = Path(__file__).resolve().parents[1] / "datasets" / "dig_default"
+
+
+@dataclass(frozen=True)
+class MakeConfig:
+    """What `dig data make` produces.
+
+    Attributes:
+        n_upper, n_lower: train garments per class; n_hard_upper, n_hard_lower: TEST HARD garments.
+        frames: motion frames per sequence (recorded unless dropped).
+        settle_frames: simulated, unrecorded frames from the canonical body to the first pose.
+        seed: master seed.
+        motion: 'cmu' (key poses of the CMU corpus, slerp-interpolated) or 'procedural'.
+        keyposes: key poses per CMU motion.
+    """
+
+    n_upper: int = 24
+    n_lower: int = 24
+    n_hard_upper: int = 2
+    n_hard_lower: int = 2
+    frames: int = 45
+    settle_frames: int = 15
+    seed: int = 0
+    motion: str = "cmu"
+    keyposes: int = 3
+
+    def __post_init__(self):
+        if self.motion not in ("cmu", "procedural"):
+            raise ValueError(f"motion must be 'cmu' or 'procedural', got {self.motion!r}")
+        if self.frames < 1 or min(self.n_upper, self.n_lower, self.n_hard_upper, self.n_hard_lower) < 0:
+            raise ValueError(f"bad dataset size in {self}")
+        if self.keyposes < 2:
+            raise ValueError(f"keyposes must be >= 2, got {self.keyposes}")
+
+
+CONFIGS: dict[str, MakeConfig] = {
+    "default": MakeConfig(),
+    "tiny": MakeConfig(n_upper=1, n_lower=1, n_hard_upper=0, n_hard_lower=0, frames=5, settle_frames=8,
+                       motion="procedural"),
+}
+
+
+def test_easy_frames(num_frames: int) -> slice:
+    """TEST EASY frames of a train sequence: its last 10 % (at least one frame)."""
+    k = max(1, int(round(0.1 * num_frames)))
+    return slice(num_frames - k, num_frames)
+
+
+def plan(cfg: MakeConfig) -> list[dict]:
+    """Every sequence of the dataset: id, split, class, family, garment seed, motion seed."""
+    out = []
+    groups = [("train", "upper", cfg.n_upper, UPPER_FAMILIES), ("train", "lower", cfg.n_lower, LOWER_FAMILIES),
+              ("test_hard", "upper", cfg.n_hard_upper, UPPER_FAMILIES),
+              ("test_hard", "lower", cfg.n_hard_lower, LOWER_FAMILIES)]
+    for gi, (split, cls, n, fams) in enumerate(groups):
+        for i in range(n):
+            fam = fams[i % len(fams)]
+            gseed = cfg.seed * 100_000 + gi * 10_000 + i
+            out.append({"id": f"{split}_{cls}_{i:03d}_{fam}", "split": split, "class": cls, "family": fam,
+                        "garment_seed": gseed, "motion_seed": gseed})
+    return out
+
+
+def _cmu_corpora(body):
+    from data.poses import default_poses_dir, load_bvh_corpus, split_corpus
+
+    return split_corpus(load_bvh_corpus(default_poses_dir(), body))
+
+
+def keypose_motion(keyposes: torch.Tensor, frames: int) -> torch.Tensor:
+    """(frames, J, 3) motion through K key poses (K, J, 3), slerp per joint, evenly timed."""
+    import roma
+
+    K = len(keyposes)
+    u = torch.linspace(0, K - 1, frames)
+    seg = u.floor().long().clamp(max=K - 2)
+    w = (u - seg).clamp(0, 1)
+    w = w * w * (3 - 2 * w)  # ease in/out at each key pose
+    out = []
+    for t in range(frames):
+        a, b = keyposes[seg[t]], keyposes[seg[t] + 1]
+        out.append(roma.rotvec_slerp(a, b, w[t:t + 1])[0])
+    return torch.stack(out).float()
+
+
+def motion_for(entry: dict, cfg: MakeConfig, body, corpora) -> tuple[torch.Tensor, dict]:
+    """The motion of one planned sequence and a description of where it came from."""
+    if cfg.motion == "procedural":
+        return procedural_motion(cfg.frames, entry["motion_seed"], list(body.joint_names), fps=30), \
+            {"source": "procedural", "seed": entry["motion_seed"]}
+    corpus = corpora[0] if entry["split"] == "train" else corpora[1]
+    rng = np.random.default_rng(entry["motion_seed"])
+    idx = rng.choice(len(corpus.poses), size=cfg.keyposes, replace=False)
+    keys = corpus.poses[idx].clone()
+    keys[:, 0] = 0.0  # global orientation: keep the body upright, facing +z (the cloth lives there)
+    return keypose_motion(keys, cfg.frames), {
+        "source": "cmu", "keypose_files": [corpus.files[i] for i in idx],
+        "keypose_subjects": [corpus.subjects[i] for i in idx], "keypose_corpus_index": [int(i) for i in idx]}
+
+
+def _make_one(entry: dict, cfg: MakeConfig, body, corpora, drape_cfg: DrapeConfig, bar=None) -> SequenceData:
+    params, err = None, None
+    for attempt in range(5):  # a garment whose openings come out wrong is redrawn from a derived seed
+        p = sample_params(entry["family"], entry["garment_seed"] + 1_000_000 * attempt)
+        try:
+            v, f = make_garment(p)
+            params = p
+            break
+        except RuntimeError as e:
+            err = e
+    if params is None:
+        raise RuntimeError(f"sequence {entry['id']}: no valid garment after 5 draws ({err})")
+    betas = random_betas(entry["garment_seed"])
+    poses, motion_info = motion_for(entry, cfg, body, corpora)
+    total = drape_cfg.settle_frames + len(poses)
+    if bar is not None:
+        bar.reset(total=total)
+    res = drape_sequence(v, f, body, betas, poses, drape_cfg, progress=(lambda k: bar.update(1)) if bar else None,
+                         pinned=belt_vertices(v, params))
+    frames = {"garment_vertices": res.garment_vertices, "betas": res.betas, "pose": res.pose,
+              "transl": res.transl, "frame_index": res.frame_index}
+    inside = res.inside_fraction
+    meta = {
+        "id": entry["id"], "split": entry["split"], "fps": drape_cfg.fps,
+        "seconds_per_frame": res.seconds_per_frame, "requested_frames": int(len(poses)),
+        "recorded_frames": int(len(res.frame_index)), "settle_frames": drape_cfg.settle_frames,
+        "dropped_frames": res.dropped,
+        "interpenetration": {"measure": "fraction of garment vertices inside the posed body (winding number)",
+                             "mean": float(inside.mean()) if len(inside) else None,
+                             "max": float(inside.max()) if len(inside) else None,
+                             "last": float(inside[-1]) if len(inside) else None},
+        "betas": betas.tolist(), "motion": motion_info, "drape_config": dataclasses.asdict(drape_cfg),
+    }
+    garment = {**params_to_json(params), "num_vertices": int(len(v)), "num_faces": int(len(f))}
+    return SequenceData(v, f, garment, frames, meta)
+
+
+def make_dataset(out: str | Path = DEFAULT_OUT, cfg: MakeConfig = CONFIGS["default"],
+                 drape_cfg: DrapeConfig | None = None, log=print) -> list[dict]:
+    """Generate (or finish) the dataset in ``out``; returns the index entries."""
+    from tqdm import tqdm
+
+    from dig_models.body import load_body_model
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    drape_cfg = drape_cfg or dataclasses.replace(DrapeConfig(), settle_frames=cfg.settle_frames)
+    config = {"make": dataclasses.asdict(cfg), "drape": dataclasses.asdict(drape_cfg)}
+    cfg_path = out / "config.json"
+    if cfg_path.is_file():
+        old = json.loads(cfg_path.read_text())
+        if old != json.loads(json.dumps(config)):
+            raise ValueError(f"{cfg_path}: the folder holds a dataset made with another config; "
+                             f"use another --out or delete the folder")
+    else:
+        tmp = cfg_path.with_name("config.json.tmp")
+        tmp.write_text(json.dumps(config, indent=1))
+        tmp.replace(cfg_path)
+    entries = plan(cfg)
+    for stale in out.glob(".tmp_*"):  # half-written sequences of an interrupted run
+        shutil.rmtree(stale)
+    body = load_body_model("anny")
+    corpora = _cmu_corpora(body) if cfg.motion == "cmu" else None
+
+    def index_entries() -> list[dict]:
+        done = []
+        for e in entries:
+            d = out / e["id"]
+            if (d / "DONE").is_file():
+                n = json.loads((d / "meta.json").read_text())["recorded_frames"]
+                done.append({"id": e["id"], "class": e["class"], "family": e["family"], "split": e["split"],
+                             "num_frames": n})
+        return done
+
+    todo = [e for e in entries if not (out / e["id"] / "DONE").is_file()]
+    log(f"dig data make: {len(entries)} sequences planned, {len(entries) - len(todo)} already done, "
+        f"writing to {out}")
+    t_start = time.perf_counter()
+    frames_bar = tqdm(total=1, desc="frames", unit="frame", position=1, leave=False)
+    for e in tqdm(todo, desc="sequences", unit="seq", position=0):
+        seq = _make_one(e, cfg, body, corpora, drape_cfg, bar=frames_bar)
+        tmp = out / f".tmp_{e['id']}"
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        save_sequence(tmp, seq)
+        final = out / e["id"]
+        if final.exists():  # a folder without DONE (cannot normally happen: the rename is atomic)
+            shutil.rmtree(final)
+        tmp.rename(final)
+        save_index(out / "index.json", index_entries(), config)
+        m = seq.meta
+        tqdm.write(f"{e['id']}: {m['recorded_frames']}/{m['requested_frames']} frames, "
+                   f"{m['seconds_per_frame']:.2f} s/frame, dropped {m['dropped_frames']}, "
+                   f"inside mean {100 * (m['interpenetration']['mean'] or 0):.2f} %")
+    frames_bar.close()
+    done = index_entries()
+    save_index(out / "index.json", done, config)
+    log(f"dig data make: {len(done)} sequences, {sum(d['num_frames'] for d in done)} frames in {out} "
+        f"({time.perf_counter() - t_start:.0f} s this run)")
+    return done
