@@ -48,8 +48,8 @@ class MakeConfig:
     n_lower: int = 24
     n_hard_upper: int = 2
     n_hard_lower: int = 2
-    frames: int = 45
-    settle_frames: int = 15
+    frames: int = 44
+    settle_frames: int = 12
     seed: int = 0
     motion: str = "cmu"
     keyposes: int = 3
