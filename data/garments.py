@@ -319,8 +319,8 @@ def _offset_shell(params: GarmentParams, body: CanonicalBody, cfg: GeneratorConf
     d = query.unsigned_distance(grid, max_dist=4 * level + 0.05)
     d = np.minimum(d, 4 * level + 0.05).reshape(len(axes[0]), len(axes[1]), len(axes[2]))
     v, f, _, _ = marching_cubes(d, level=level, spacing=(h, h, h))
-    # marching cubes orients faces towards decreasing values (inwards here): flip to point outwards
-    return v + lo, f[:, ::-1].astype(np.int64)
+    # scikit-image orients the faces towards increasing values: away from the body, outwards
+    return v + lo, f.astype(np.int64)
 
 
 def _push_outside(v: np.ndarray, body_query, min_gap: float, rounds: int = 5) -> np.ndarray:
