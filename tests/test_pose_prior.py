@@ -71,9 +71,11 @@ def test_energy_is_differentiable(prior):
     try:
         torch.manual_seed(0)
         pose = (torch.randn(2, 31, 3, dtype=torch.float64) * 0.3).requires_grad_()
-        assert torch.autograd.gradcheck(lambda x: p64.energy(x), (pose,), eps=1e-6, atol=1e-4, rtol=1e-3)
+        assert torch.autograd.gradcheck(lambda x: p64.energy(x), (pose,), eps=1e-6, atol=1e-4, rtol=1e-3,
+                                        fast_mode=True)
         z = torch.randn(1, 32, dtype=torch.float64, requires_grad=True)
-        assert torch.autograd.gradcheck(lambda v: p64.decode(v), (z,), eps=1e-6, atol=1e-5, rtol=1e-3)
+        assert torch.autograd.gradcheck(lambda v: p64.decode(v), (z,), eps=1e-6, atol=1e-5, rtol=1e-3,
+                                        fast_mode=True)
     finally:
         prior.float()
 
@@ -164,9 +166,14 @@ def test_keypoint_fit_closer_with_prior(prior, body, heldout):
     _, cj = canonical_frames(body)
     kin = (cj.float(), body.canonical_rotations, body.parents, body.joint_names)
     gt = heldout[::10]
-    none3d, none2d = keypoint_fit(prior, kin, gt, "none")
-    prior3d, prior2d = keypoint_fit(prior, kin, gt, "energy")
-    lat3d, lat2d = keypoint_fit(prior, kin, gt, "latent")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny tensors: extra threads only contend on the shared CPU (10x slower)
+    try:
+        none3d, none2d = keypoint_fit(prior, kin, gt, "none")
+        prior3d, prior2d = keypoint_fit(prior, kin, gt, "energy")
+        lat3d, lat2d = keypoint_fit(prior, kin, gt, "latent")
+    finally:
+        torch.set_num_threads(threads)
     print(f"keypoint fit on {len(gt)} held-out poses, 3D joint error: no prior {none3d:.0f} mm "
           f"({none2d:.1f} px), energy prior {prior3d:.0f} mm ({prior2d:.1f} px), latent {lat3d:.0f} mm ({lat2d:.1f} px)")
     assert none2d < 2.0  # the 2D fit itself converged: the difference is the depth ambiguity

@@ -1,0 +1,80 @@
+"""Figures of the pose prior's model card: retargeting error, held-out reconstruction,
+energy vs random poses, and the keypoint-fit comparison. Printed, never asserted.
+
+    python benchmarks/pose_prior.py [--poses DIR] [--name cmu_mb]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))  # the keypoint fit lives with its test
+
+
+def retargeting_figures(poses_dir: Path, body) -> dict:
+    from data.poses import BVHClip, COMPARED_JOINTS, Retargeter, read_bvh
+
+    rt = Retargeter.for_body(body)
+    errs, angs, base, floor = [], [], [], []
+    for f in sorted(poses_dir.glob("*.bvh")):
+        clip = read_bvh(f)
+        pose, _ = rt(clip)
+        e, a = rt.joint_error(clip, pose)
+        errs.append(e)
+        angs.append(a)
+        root_only = torch.cat([pose[:, :1], torch.zeros_like(pose[:, 1:])], 1)
+        base.append(rt.joint_error(clip, root_only)[0])
+        # the same clip's zero pose (a T-pose): only the skeletons' proportions differ
+        zero = BVHClip(clip.path, clip.names, clip.parents, clip.offsets, clip.channels,
+                       np.zeros((1, clip.motion.shape[1])))
+        floor.append(rt.joint_error(zero, rt(zero)[0])[0])
+    e = torch.cat(errs)
+    return {"retarget_mean_mm": 1000 * float(e.mean()), "retarget_median_mm": 1000 * float(e.median()),
+            "retarget_root_only_mm": 1000 * float(torch.cat(base).mean()),
+            "retarget_zero_pose_floor_mm": 1000 * float(torch.cat(floor).mean()),
+            "bone_direction_max_deg": float(torch.cat(angs).max()),
+            "per_joint_mm": {n: round(1000 * float(v), 1) for n, v in zip(COMPARED_JOINTS, e.mean(0))},
+            "num_frames": int(len(e))}
+
+
+def main() -> None:
+    from data.poses import canonical_frames, default_poses_dir, load_bvh_corpus, split_corpus
+    from dig_models.body import load_body_model
+    from dig_models.pose_prior import load_pose_prior
+    from dig_models.pose_prior_train import evaluate
+    from test_pose_prior import keypoint_fit
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--poses", type=Path, default=default_poses_dir())
+    ap.add_argument("--name", default="cmu_mb")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    body = load_body_model("anny")
+    out = retargeting_figures(args.poses, body.double())
+    body = body.float()
+    prior = load_pose_prior(args.name)
+    _, held = split_corpus(load_bvh_corpus(args.poses, body))
+    x = held.poses.clone()
+    x[:, 0] = 0.0
+    out.update(evaluate(prior, x))
+    _, cj = canonical_frames(body)
+    kin = (cj.float(), body.canonical_rotations, body.parents, body.joint_names)
+    gt = x[::5]
+    for mode in ("none", "energy", "latent"):
+        t = time.perf_counter()
+        e3, e2 = keypoint_fit(prior, kin, gt, mode)
+        out[f"keypoint_fit_{mode}"] = {"joint_error_mm": round(e3, 1), "residual_px": round(e2, 2),
+                                       "seconds": round(time.perf_counter() - t, 1), "poses": len(gt)}
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
