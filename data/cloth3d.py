@@ -303,3 +303,18 @@ def read_sample(sample_dir: str | Path, garment: str, body, smoothing: float = 0
         poses=smpl_to_dig_pose(local, body).astype(np.float32),
         transl=(trans @ R_ZUP).astype(np.float32), gender=info["gender"],
     )
+
+
+def to_sequence(g: Cloth3DGarment, sample: str, body_spec: str):
+    """A :class:`data.formats.SequenceData` (DIG's dataset layout) of one read garment."""
+    from data.formats import SequenceData
+
+    t = len(g.frames)
+    return SequenceData(
+        template_vertices=g.template, template_faces=g.faces,
+        garment={"class": g.garment_class, "family": g.name.lower(), "source": "cloth3d", "sample": sample,
+                 "garment": g.name, "fabric": g.fabric},
+        frames={"garment_vertices": g.frames, "betas": np.tile(g.betas, (t, 1)), "pose": g.poses,
+                "transl": g.transl, "frame_index": np.arange(t)},
+        meta={"source": "cloth3d", "body": body_spec, "gender": g.gender, "num_frames": t},
+    )

@@ -40,6 +40,14 @@ def register(sub) -> None:
     p.add_argument("--limit", type=int, default=0, help="process at most this many sequences (0 = all)")
     p.add_argument("--force", action="store_true", help="redo sequences already preprocessed")
     p.set_defaults(func=run_preprocess)
+    c = sub.add_parser("cloth3d-import", help="convert CLOTH3D samples (needs SMPL files) into a DIG dataset folder")
+    c.add_argument("samples", nargs="+", help="CLOTH3D sample folders (each holds info.mat, <Garment>.obj/.pc16)")
+    c.add_argument("--out", required=True, help="dataset folder to write (one sub-folder per sample and garment)")
+    c.add_argument("--smpl", default=None, help="SMPL model file used for both genders")
+    c.add_argument("--smpl-female", default=None, help="SMPL female model file (gender 0)")
+    c.add_argument("--smpl-male", default=None, help="SMPL male model file (gender 1)")
+    c.add_argument("--garments", default="Tshirt,Top,Trousers,Skirt", help="garment names to import (comma-separated)")
+    c.set_defaults(func=run_cloth3d_import)
 
 
 def find_sequences(data_dir: Path) -> list[Path]:
@@ -212,4 +220,46 @@ def run_preprocess(args) -> int:
         print(f"preprocessed {len(records)} sequences ({len(heads)} distinct templates) in {time.time() - t0:.0f} s; "
               f"IR M_initial mean {ir0.mean():.2f}% (max {ir0.max():.2f}%), M_clean mean {ir1.mean():.3f}% "
               f"(max {ir1.max():.3f}%)")
+    return 0
+
+
+def run_cloth3d_import(args) -> int:
+    """Read each sample's garments (:mod:`data.cloth3d`) and save them as DIG sequences;
+    folders already complete (``DONE``) are skipped, so a rerun resumes."""
+    import torch
+    from tqdm import tqdm
+
+    from data.cloth3d import GARMENT_CLASSES, load_info, read_sample, to_sequence
+    from data.formats import save_index, save_sequence
+    from dig_models.body import load_body_model
+
+    files = {0: args.smpl_female or args.smpl, 1: args.smpl_male or args.smpl}
+    if not any(files.values()):
+        raise ValueError("cloth3d-import needs --smpl, or --smpl-female and --smpl-male")
+    wanted = [g for g in args.garments.split(",") if g]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    bodies: dict = {}
+    entries, skipped = [], 0
+    for sample in tqdm([Path(s) for s in args.samples], desc="cloth3d", unit="sample"):
+        info = load_info(sample / "info.mat")
+        spec = files[info["gender"]]
+        if not spec:
+            raise ValueError(f"{sample / 'info.mat'}: gender {info['gender']} needs "
+                             f"--smpl-{'male' if info['gender'] else 'female'} (or --smpl)")
+        if spec not in bodies:
+            bodies[spec] = load_body_model(f"smpl:{spec}", dtype=torch.float64)
+        for garment in [g for g in info["outfit"] if g in wanted]:
+            if GARMENT_CLASSES.get(garment) is None:
+                skipped += 1
+                continue
+            seq_id = f"{sample.name}_{garment}"
+            if not (out / seq_id / "DONE").is_file():
+                save_sequence(out / seq_id, to_sequence(read_sample(sample, garment, bodies[spec]), sample.name,
+                                                        f"smpl:{spec}"))
+            entries.append({"id": seq_id, "class": GARMENT_CLASSES[garment], "family": garment.lower(),
+                            "split": "train", "num_frames": int(info["poses"].shape[1])})
+    save_index(out / "index.json", entries, {"source": "cloth3d"})
+    print(f"{out}: {len(entries)} CLOTH3D sequences ({skipped} garments of other classes skipped); "
+          f"next: dig preprocess {out} --body smpl:PATH")
     return 0

@@ -40,12 +40,17 @@ def make_smpl(path) -> None:
 
 
 @pytest.fixture(scope="module")
-def smpl(tmp_path_factory):
-    from dig_models.body import load_body_model
-
+def smpl_path(tmp_path_factory):
     p = tmp_path_factory.mktemp("smpl") / "SMPL_SYNTH.npz"
     make_smpl(p)
-    return load_body_model(f"smpl:{p}", dtype=torch.float64)
+    return p
+
+
+@pytest.fixture(scope="module")
+def smpl(smpl_path):
+    from dig_models.body import load_body_model
+
+    return load_body_model(f"smpl:{smpl_path}", dtype=torch.float64)
 
 
 def _lbs(x, w, g):
@@ -195,3 +200,22 @@ def test_wrong_point_count_is_reported(smpl, sample, tmp_path):
         read_sample(bad, "Tshirt", smpl)
     with pytest.raises(ValueError, match="no garment 'Dress'"):
         read_sample(d, "Dress", smpl)
+
+
+def test_cloth3d_import_command(sample, smpl_path, tmp_path, capsys):
+    """`dig cloth3d-import` writes a DIG sequence folder that the dataset reader loads back."""
+    from data.formats import load_index, load_sequence
+    from fitting.cli import main
+
+    d, tpl, faces, poses, transl, betas, frames = sample
+    out = tmp_path / "ds"
+    argv = ["cloth3d-import", str(d), "--smpl", str(smpl_path), "--out", str(out)]
+    assert main(argv) == 0
+    seq = load_sequence(out / "01_01_s0_Tshirt")
+    assert seq.garment["class"] == "upper" and seq.num_frames == 4
+    np.testing.assert_allclose(seq.frames["garment_vertices"], frames, atol=2e-3)
+    np.testing.assert_allclose(seq.frames["pose"], poses, atol=1e-5)
+    assert np.linalg.norm(seq.template_vertices - tpl, axis=1).max() < 0.01
+    assert [e["id"] for e in load_index(out)] == ["01_01_s0_Tshirt"]
+    assert main(["cloth3d-import", str(d), "--out", str(out)]) == 1
+    assert "needs --smpl" in capsys.readouterr().err
