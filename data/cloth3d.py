@@ -25,6 +25,9 @@ root at the origin when ``transl = 0``; pose relative to the body model's canoni
    root lands on ``trans``, as in DIG's body interface).
 ``zrot`` is a rotation of the whole sample (body and garment alike), so frames and body
 parameters are returned without it.
+
+:func:`to_sequence` turns the result into DIG's dataset layout (:mod:`data.formats`);
+``dig cloth3d-import`` does that for many samples.
 """
 from __future__ import annotations
 

@@ -12,6 +12,9 @@ For each ``DATA_DIR/<seq>/`` holding ``DONE``, ``template.obj`` and ``garment.js
 
 Folders already done are skipped, so an interrupted run resumes where it stopped. Sequences that
 share a template (same file content) are computed once and copied.
+
+`dig cloth3d-import SAMPLE... --smpl PATH --out DIR` converts CLOTH3D samples (:mod:`data.cloth3d`)
+into the same dataset layout, ready for ``dig preprocess DIR --body smpl:PATH``.
 """
 from __future__ import annotations
 
