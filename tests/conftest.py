@@ -7,7 +7,8 @@ import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+# one thread: small ops are fastest so, and two threads oversubscribe a loaded 2-core machine badly
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")

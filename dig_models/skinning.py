@@ -1,0 +1,195 @@
+"""The learned garment skinning field and the draping function M_G (paper Eq. 6–7).
+
+    M_G(x, β, θ) = W(x + Δx_β(x) + Δx_θ(x), J(β), θ, 𝒲(x))
+    𝒲(x) = w(x) 𝒲,   Δx_β(x) = w(x) B_s(β)                         (Eq. 7)
+
+x is a point of the canonical space (mean body, canonical pose; body world frame,
+metres). w(x) ∈ R^{N_B} is a softmax MLP over the body's vertices (:class:`SkinningWeightField`),
+trained with KL to w̄(x) (Eq. 8–9); Δx_θ is the pose displacement of Bertiche et al.
+(:class:`PoseDisplacement`): a pose encoder gives an embedding e(θ), a point MLP gives
+blend matrices M(x), and Δx_θ(x) = M(x) e(θ).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from dig_models.body.base import BodyModel, BodyOutput
+from dig_models.body.lbs import linear_blend_skinning, pose_to_rotmat, rotmat_to_6d
+
+
+def positional_encoding(x: torch.Tensor, num_freqs: int) -> torch.Tensor:
+    """(..., 3) → (..., 3 + 6 num_freqs): x, sin(2^k π x), cos(2^k π x)."""
+    if num_freqs == 0:
+        return x
+    freqs = (2.0 ** torch.arange(num_freqs, dtype=x.dtype, device=x.device)) * torch.pi
+    xf = x[..., None, :] * freqs[:, None]  # (..., K, 3)
+    return torch.cat([x, torch.sin(xf).flatten(-2), torch.cos(xf).flatten(-2)], dim=-1)
+
+
+def mlp(d_in: int, width: int, depth: int, d_out: int, act=nn.ReLU) -> nn.Sequential:
+    """``depth`` hidden layers of ``width`` with ``act``, then a linear output layer."""
+    layers, d = [], d_in
+    for _ in range(depth):
+        layers += [nn.Linear(d, width), act()]
+        d = width
+    layers.append(nn.Linear(d, d_out))
+    return nn.Sequential(*layers)
+
+
+@dataclass(frozen=True)
+class SkinningConfig:
+    """Args:
+        num_body_vertices: N_B (13,718 for Anny).
+        num_pose_joints: joints fed to the pose encoder (all but the root).
+        weight_width / weight_depth: the w(x) MLP. (Default: 256 / 4)
+        weight_freqs: positional-encoding frequencies of w(x)'s input. (Default: 4)
+        pose_embedding: size of e(θ). (Default: 32)
+        pose_width / pose_depth: both Δx_θ MLPs. (Default: 256 / 3)
+        pose_freqs: positional-encoding frequencies of the blend-matrix MLP. (Default: 6)
+    """
+
+    num_body_vertices: int
+    num_pose_joints: int
+    weight_width: int = 256
+    weight_depth: int = 4
+    weight_freqs: int = 4
+    pose_embedding: int = 32
+    pose_width: int = 256
+    pose_depth: int = 3
+    pose_freqs: int = 6
+
+
+class SkinningWeightField(nn.Module):
+    """w(x): canonical points (..., 3) → (..., N_B) weights over body vertices (rows sum to 1)."""
+
+    def __init__(self, config: SkinningConfig):
+        super().__init__()
+        self.config = config
+        self.net = mlp(3 + 6 * config.weight_freqs, config.weight_width, config.weight_depth, config.num_body_vertices)
+
+    def logits(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(positional_encoding(x, self.config.weight_freqs))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.softmax(self.logits(x), dim=-1)
+
+
+class PoseDisplacement(nn.Module):
+    """Δx_θ(x) = M(x) e(θ) in the canonical space.
+
+    ``pose`` is (B, J, 3|6) or (B, J, 3, 3) relative to the canonical pose; the root
+    (global orientation) is dropped, so Δx_θ depends on the articulation only.
+    """
+
+    def __init__(self, config: SkinningConfig):
+        super().__init__()
+        self.config = config
+        e = config.pose_embedding
+        self.encoder = mlp(6 * config.num_pose_joints, config.pose_width, config.pose_depth, e)
+        self.blend = mlp(3 + 6 * config.pose_freqs, config.pose_width, config.pose_depth, 3 * e)
+        # start from zero displacement: the draping then equals skinning alone
+        nn.init.zeros_(self.blend[-1].weight)
+        nn.init.zeros_(self.blend[-1].bias)
+
+    def embed(self, pose: torch.Tensor) -> torch.Tensor:
+        """(B, J, ·) pose → (B, E) embedding e(θ)."""
+        rot = pose_to_rotmat(pose)[:, 1:]
+        feat = rotmat_to_6d(rot) - rotmat_to_6d(torch.eye(3, dtype=rot.dtype, device=rot.device))
+        return self.encoder(feat.flatten(1))
+
+    def blend_matrices(self, x: torch.Tensor) -> torch.Tensor:
+        """(..., 3) canonical points → (..., 3, E)."""
+        m = self.blend(positional_encoding(x, self.config.pose_freqs))
+        return m.reshape(*x.shape[:-1], 3, self.config.pose_embedding)
+
+    def forward(self, x: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+        """x (B or 1, N, 3), pose (B, J, ·) → (B, N, 3)."""
+        return torch.einsum("bnke,be->bnk", self.blend_matrices(x).expand(pose.shape[0], -1, -1, -1), self.embed(pose))
+
+
+@dataclass
+class DrapeInputs:
+    """Per-point quantities that depend on canonical points only: cache them between
+    re-extractions of a garment (they cost an MLP pass each).
+
+    Attributes:
+        points: (1, N, 3) canonical points x.
+        weights: (1, N, N_B) w(x).
+        blend: (1, N, 3, E) M(x), or None when Δx_θ is not used.
+    """
+
+    points: torch.Tensor
+    weights: torch.Tensor
+    blend: torch.Tensor | None
+
+
+class GarmentSkinning(nn.Module):
+    """M_G for one garment class: a weight field, optionally a pose displacement.
+
+    Args:
+        config: :class:`SkinningConfig`.
+        with_pose_displacement: build Δx_θ. (Default: True)
+    """
+
+    def __init__(self, config: SkinningConfig, with_pose_displacement: bool = True):
+        super().__init__()
+        self.config = config
+        self.weight_field = SkinningWeightField(config)
+        self.pose_displacement = PoseDisplacement(config) if with_pose_displacement else None
+
+    def prepare(self, points: torch.Tensor) -> DrapeInputs:
+        """Evaluate the point MLPs at (N, 3) canonical points."""
+        x = points.reshape(1, -1, 3)
+        blend = self.pose_displacement.blend_matrices(x) if self.pose_displacement is not None else None
+        return DrapeInputs(points=x, weights=self.weight_field(x), blend=blend)
+
+    def forward(self, body: BodyModel, inputs: DrapeInputs, betas: torch.Tensor, pose: torch.Tensor,
+                body_out: BodyOutput | None = None, points: torch.Tensor | None = None) -> torch.Tensor:
+        """Drape canonical points (Eq. 6).
+
+        Args:
+            body: the body model (its 𝒲, B_s and transforms).
+            inputs: from :meth:`prepare`.
+            betas, pose: (B, ·) body parameters (pose relative to the canonical pose).
+            body_out: ``body(betas, pose, transl)`` when already computed (its transforms,
+                translation included, are used).
+            points: (1 or B, N, 3) points to use instead of ``inputs.points`` — e.g. the
+                differentiable-surface vertices, equal in value, carrying ∂x/∂z.
+
+        Returns:
+            (B, N, 3) posed points.
+        """
+        if body_out is None:
+            body_out = body(betas, pose)
+        x = inputs.points if points is None else points
+        w = inputs.weights
+        bs = body.shape_displacement(betas)                         # (B, N_B, 3)
+        x = x + torch.einsum("bnv,bvk->bnk", w.expand(bs.shape[0], -1, -1), bs)  # + Δx_β
+        if inputs.blend is not None:
+            e = self.pose_displacement.embed(pose)
+            x = x + torch.einsum("bnke,be->bnk", inputs.blend.expand(e.shape[0], -1, -1, -1), e)  # + Δx_θ
+        skin_w = w @ body.skinning_weights                          # 𝒲(x) = w(x) 𝒲
+        return linear_blend_skinning(x, skin_w, body_out.transforms)
+
+
+def closest_vertex_skinning(body: BodyModel, points: torch.Tensor, betas: torch.Tensor,
+                            body_out: BodyOutput) -> torch.Tensor:
+    """The SMPLicit-style baseline: each point takes the skinning weights and shape
+    displacement of its closest canonical body vertex (mean body), no Δx_θ.
+
+    Args:
+        points: (N, 3) canonical points.
+    Returns:
+        (B, N, 3) posed points.
+    """
+    from scipy.spatial import cKDTree
+
+    with torch.no_grad():
+        rest = body.rest_vertices(torch.zeros(1, body.num_betas, dtype=body.dtype, device=body.device))[0]
+        _, idx = cKDTree(rest.cpu().numpy()).query(points.detach().cpu().numpy())
+        nearest = torch.as_tensor(idx, dtype=torch.long, device=body.device)
+    bs = body.shape_displacement(betas)[:, nearest]                # (B, N, 3)
+    return linear_blend_skinning(points[None] + bs, body.skinning_weights[nearest], body_out.transforms)

@@ -1,0 +1,58 @@
+"""Skinning field and M_G (Eq. 6–7)."""
+import torch
+
+from dig_models.body.lbs import linear_blend_skinning
+from dig_models.skinning import (DrapeInputs, GarmentSkinning, SkinningConfig, closest_vertex_skinning,
+                                 positional_encoding)
+
+
+def make(anny_body, **kw):
+    torch.manual_seed(0)
+    cfg = SkinningConfig(num_body_vertices=anny_body.num_vertices, num_pose_joints=anny_body.num_joints - 1,
+                         weight_width=32, weight_depth=2, pose_width=32, pose_depth=2, **kw)
+    return GarmentSkinning(cfg)
+
+
+def test_weights_are_a_distribution(anny_body):
+    sk = make(anny_body)
+    w = sk.weight_field(torch.rand(50, 3) - 0.5)
+    assert w.shape == (50, anny_body.num_vertices) and (w >= 0).all()
+    assert torch.allclose(w.sum(-1), torch.ones(50), atol=1e-5)
+    assert positional_encoding(torch.zeros(4, 3), 3).shape == (4, 21)
+
+
+def test_drape_with_body_weights_equals_body_lbs(anny_body):
+    """w(x) = one-hot at body vertex i, Δx_θ = 0: M_G of the mean-body vertex is the body's LBS."""
+    body = anny_body
+    sk = make(body)  # Δx_θ starts at zero
+    idx = torch.tensor([0, 500, 4000, 9000, 13000])
+    mean = body(torch.zeros(1, 6)).canonical_vertices[0, idx]
+    onehot = torch.zeros(1, len(idx), body.num_vertices)
+    onehot[0, torch.arange(len(idx)), idx] = 1.0
+    inputs = DrapeInputs(points=mean[None], weights=onehot, blend=sk.pose_displacement.blend_matrices(mean[None]))
+    g = torch.Generator().manual_seed(3)
+    betas, pose = torch.randn(2, 6, generator=g), 0.3 * torch.randn(2, 31, 3, generator=g)
+    out = body(betas, pose, torch.tensor([[0.0, 0.1, 2.0], [0.3, 0.0, 1.5]]))
+    draped = sk(body, inputs, betas, pose, body_out=out)
+    expect = linear_blend_skinning(out.canonical_vertices[:, idx], body.skinning_weights[idx], out.transforms)
+    assert torch.allclose(draped, expect, atol=1e-5)
+    assert (draped - out.vertices[:, idx]).norm(dim=-1).max() < 1e-2  # ≈ the native body (LBS re-blend)
+    # the closest-vertex baseline does the same for points on the body
+    base = closest_vertex_skinning(body, mean, betas, out)
+    assert torch.allclose(base, expect, atol=1e-5)
+
+
+def test_pose_displacement_gradients_reach_both_mlps(anny_body):
+    sk = make(anny_body)
+    torch.nn.init.normal_(sk.pose_displacement.blend[-1].weight, std=0.01)
+    x = torch.rand(1, 20, 3) - 0.5
+    d = sk.pose_displacement(x, 0.2 * torch.randn(3, 31, 3))
+    assert d.shape == (3, 20, 3)
+    d.square().sum().backward()
+    assert sk.pose_displacement.encoder[0].weight.grad.abs().sum() > 0
+    assert sk.pose_displacement.blend[0].weight.grad.abs().sum() > 0
+    # the root (global orientation) does not enter Δx_θ
+    p = 0.2 * torch.randn(1, 31, 3)
+    q = p.clone()
+    q[0, 0] += 1.0
+    assert torch.allclose(sk.pose_displacement(x, p), sk.pose_displacement(x, q))
