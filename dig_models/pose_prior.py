@@ -137,8 +137,8 @@ class PosePrior(nn.Module):
 
         E(θ) = ‖μ‖² + w Σ_j ‖R_j(θ) − R_j(decode(μ))‖²_F with μ = μ_enc(θ), w =
         ``config.energy_recon_weight``: a negative-ELBO-like score. ‖μ‖² alone is blind
-        to poses the encoder was never shown (trained on CMU, it scored random poses
-        with 45° joint angles *lower* than held-out mocap in 98 % of pairs); the decoder
+        to poses the encoder was never shown (the shipped CMU prior gives random poses
+        with joint angles up to 45° a *lower* ‖μ‖² than held-out mocap in 88 % of pairs); the decoder
         only produces plausible poses, so a pose it cannot reproduce costs more.
         """
         mu, _ = self.encode(pose)
