@@ -17,7 +17,6 @@ import json
 import logging
 import math
 import os
-import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -246,11 +245,19 @@ def train_pose_prior(train_poses: torch.Tensor, prior, kin, cfg: PosePriorTrainC
 def run_training(poses_dir: Path, body_spec: str, out: Path, cfg: PosePriorTrainConfig,
                  hidden: int = 256, resume: bool = False, progress: bool = True, command: str = "") -> dict:
     """Load data, train, evaluate on the held-out split, write weights (atomically)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the model is small: more threads only contend on a shared CPU
+    try:
+        return _run_training(poses_dir, body_spec, out, cfg, hidden, resume, progress, command)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run_training(poses_dir, body_spec, out, cfg, hidden, resume, progress, command) -> dict:
     from dig_models.body import load_body_model
     from dig_models.pose_prior import PosePrior, PosePriorConfig, save_pose_prior
     from data.poses import canonical_frames
 
-    torch.set_num_threads(1)  # the machine is shared; the model is small
     body = load_body_model(body_spec)
     corpus = load_corpus(poses_dir, body)
     train, held = prepare(corpus)
@@ -285,7 +292,11 @@ def _cmd(args) -> int:
     if args.epochs is not None and args.epochs < 1:
         raise ValueError(f"--epochs must be >= 1, got {args.epochs}")
     cfg = PosePriorTrainConfig(**{k: v for k, v in (("epochs", args.epochs), ("seed", args.seed)) if v is not None})
-    command = "dig train pose-prior " + " ".join(sys.argv[3:]) if len(sys.argv) > 3 else "dig train pose-prior"
+    # the command as given (its non-default options), for the record stored with the weights
+    flags = [(f"--{k}", getattr(args, k)) for k in ("poses", "body", "out", "epochs", "seed", "hidden")]
+    defaults = {"--body": "anny", "--hidden": 256}
+    command = " ".join(["dig train pose-prior"] + [f"{k} {v}" for k, v in flags
+                                                  if v is not None and defaults.get(k) != v])
     info = run_training(poses, args.body, out, cfg, hidden=args.hidden, resume=args.resume, command=command)
     keys = ("num_poses", "seconds", "recon_deg_mean", "recon_deg_median", "frac_lower90", "frac_lower45")
     print(json.dumps({"out": str(out), **{k: info[k] for k in keys if k in info}}, indent=1))

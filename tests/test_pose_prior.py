@@ -319,3 +319,5 @@ def test_cli_trains_smpl_prior_from_amass_layout(tmp_path):
     info = pose_prior_info(path=out)
     assert info["num_poses"] == 24 and info["num_train_with_mirror"] == 24 and info["heldout_subjects"] == ["s14"]
     assert np.isfinite(info["recon_deg_mean"])
+    assert info["command"] == (f"dig train pose-prior --poses {tmp_path / 'amass'} --body smpl:{smpl} "
+                               f"--out {out} --epochs 2 --hidden 32")
