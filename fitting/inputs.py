@@ -1,0 +1,180 @@
+"""Reading the inputs of `dig fit`: label map, photo, instance map, keypoints, camera, body init.
+
+Each reader checks its file and raises ``ValueError`` / ``FileNotFoundError`` with one
+line naming the file and the problem.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fitting.labels import BACKGROUND, LOWER, UPPER, to_dig_labels
+
+# OpenPose BODY_25 keypoints that have a counterpart joint of Anny's cmu_mb rig
+BODY25_TO_CMU = {
+    1: "Neck1", 2: "RightArm", 3: "RightForeArm", 4: "RightHand", 5: "LeftArm", 6: "LeftForeArm", 7: "LeftHand",
+    8: "Hips", 9: "RightUpLeg", 10: "RightLeg", 11: "RightFoot", 12: "LeftUpLeg", 13: "LeftLeg", 14: "LeftFoot",
+}
+
+
+def _read_image(path: Path, what: str):
+    from PIL import Image, UnidentifiedImageError
+
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: {what} not found")
+    try:
+        with Image.open(path) as im:
+            im.load()
+            return im.copy()
+    except (UnidentifiedImageError, OSError, SyntaxError) as e:
+        raise ValueError(f"{path}: unreadable or truncated {what} ({e})") from None
+
+
+def load_label_map(path: str | Path, convention: str = "cihp") -> np.ndarray:
+    """(H, W) uint8 DIG labels (0 bg, 1 body, 2 upper, 3 lower) from a label-map image.
+
+    Palette ('P'), grey ('L', 'I;16', 'I') images hold label ids directly; an RGB image is
+    accepted only when its three channels are equal (a grey map saved as RGB).
+    """
+    path = Path(path)
+    im = _read_image(path, "label map")
+    if im.mode in ("P", "L", "I;16", "I", "I;16B"):
+        lab = np.asarray(im)
+    elif im.mode in ("RGB", "RGBA"):
+        arr = np.asarray(im.convert("RGB"))
+        if not (np.array_equal(arr[..., 0], arr[..., 1]) and np.array_equal(arr[..., 0], arr[..., 2])):
+            raise ValueError(f"{path}: a colour image, not a label map; save the parser's label ids "
+                             "(palette or grey PNG), not its colour visualisation")
+        lab = arr[..., 0]
+    else:
+        raise ValueError(f"{path}: unsupported label-map mode {im.mode!r}")
+    return to_dig_labels(lab, convention, source=str(path))
+
+
+def load_photo(path: str | Path, size: tuple[int, int]) -> np.ndarray:
+    """(H, W, 3) uint8 RGB photo; must have the label map's ``size`` = (W, H)."""
+    path = Path(path)
+    im = _read_image(path, "photo").convert("RGB")
+    if im.size != tuple(size):
+        raise ValueError(f"{path}: photo is {im.size[0]}x{im.size[1]} but the label map is {size[0]}x{size[1]}")
+    return np.asarray(im)
+
+
+def load_instances(path: str | Path, size: tuple[int, int]) -> np.ndarray:
+    """(H, W) int instance map (0 background, k person k) of the label map's size."""
+    path = Path(path)
+    im = _read_image(path, "instance map")
+    if im.size != tuple(size):
+        raise ValueError(f"{path}: instance map is {im.size[0]}x{im.size[1]} but the label map is {size[0]}x{size[1]}")
+    arr = np.asarray(im)
+    if arr.ndim != 2:
+        arr = arr[..., 0]
+    return arr.astype(np.int64)
+
+
+def select_person(labels: np.ndarray, instances: np.ndarray | None, person: int | None, source: str) -> np.ndarray:
+    """Keep one person's labels: with an instance map, person ``person`` (default: the
+    largest); then check the person is not empty."""
+    if instances is not None:
+        ids, counts = np.unique(instances[instances > 0], return_counts=True)
+        if person is None:
+            if len(ids) == 0:
+                raise ValueError(f"{source}: the instance map holds no person")
+            person = int(ids[np.argmax(counts)])
+        elif person not in ids:
+            raise ValueError(f"{source}: person {person} is not in the instance map (present: {ids.tolist()})")
+        labels = np.where(instances == person, labels, BACKGROUND).astype(np.uint8)
+    if (labels != BACKGROUND).sum() < 16:
+        raise ValueError(f"{source}: the person is empty (fewer than 16 labelled pixels)")
+    return labels
+
+
+@dataclass(frozen=True)
+class Keypoints:
+    """2D keypoints of one person: (K, 2) pixels, (K,) confidences, and our joint names."""
+
+    xy: np.ndarray
+    confidence: np.ndarray
+    joints: tuple[str, ...]
+
+
+def load_keypoints(path: str | Path, person_mask: np.ndarray | None = None) -> Keypoints:
+    """OpenPose JSON (``people[*].pose_keypoints_2d``, BODY_25) → the person's keypoints.
+
+    With several people, the one whose confident keypoints fall most inside
+    ``person_mask`` is used.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: keypoint file not found")
+    try:
+        d = json.loads(path.read_text())
+        people = d["people"]
+        arrays = [np.asarray(p["pose_keypoints_2d"], dtype=np.float64).reshape(-1, 3) for p in people]
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{path}: not an OpenPose keypoint file ({type(e).__name__}: {e})") from None
+    if not arrays:
+        raise ValueError(f"{path}: no people in the keypoint file")
+    for a in arrays:
+        if a.shape[0] < 15:
+            raise ValueError(f"{path}: expected BODY_25 keypoints (25 per person), got {a.shape[0]}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"{path}: keypoints contain NaN or Inf")
+
+    def score(a):
+        if person_mask is None:
+            return a[:, 2].sum()
+        h, w = person_mask.shape
+        s = 0.0
+        for x, y, c in a:
+            if c > 0.1 and 0 <= int(y) < h and 0 <= int(x) < w and person_mask[int(y), int(x)]:
+                s += c
+        return s
+
+    best = max(arrays, key=score)
+    idx = sorted(BODY25_TO_CMU)
+    return Keypoints(xy=best[idx, :2].copy(), confidence=best[idx, 2].copy(), joints=tuple(BODY25_TO_CMU[i] for i in idx))
+
+
+def load_body_init(path: str | Path) -> dict:
+    """``--body-init`` JSON: any of ``betas`` (6), ``pose`` (31×3 axis-angle, relative to the
+    canonical pose), ``transl`` (3) — e.g. the ``body`` part of a previous params.json."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: body-init file not found")
+    try:
+        d = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    d = d.get("body", d) if isinstance(d, dict) else d
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: body-init must be an object with betas / pose / transl")
+    out = {}
+    shapes = {"betas": (6,), "pose": (31, 3), "transl": (3,)}
+    for k, shape in shapes.items():
+        if k in d:
+            try:
+                a = np.asarray(d[k], dtype=np.float64)
+            except (TypeError, ValueError):
+                raise ValueError(f"{path}: {k} is not numeric") from None
+            if a.size != int(np.prod(shape)):
+                raise ValueError(f"{path}: {k} must have {int(np.prod(shape))} values, got {a.size}")
+            if not np.isfinite(a).all():
+                raise ValueError(f"{path}: {k} contains NaN or Inf")
+            out[k] = a.reshape(shape)
+    if not out:
+        raise ValueError(f"{path}: body-init has none of betas, pose, transl")
+    return out
+
+
+def garments_present(labels: np.ndarray, min_pixels: int = 64) -> list[str]:
+    """Garment classes with at least ``min_pixels`` pixels in the DIG label map."""
+    out = []
+    if (labels == UPPER).sum() >= min_pixels:
+        out.append("upper")
+    if (labels == LOWER).sum() >= min_pixels:
+        out.append("lower")
+    return out
