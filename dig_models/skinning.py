@@ -113,17 +113,27 @@ class PoseDisplacement(nn.Module):
 @dataclass
 class DrapeInputs:
     """Per-point quantities that depend on canonical points only: cache them between
-    re-extractions of a garment (they cost an MLP pass each).
+    re-extractions of a garment (each costs an MLP pass).
+
+    w(x) is kept sparse — its ``top_k`` largest entries, renormalised — because a dense
+    (N, N_B) matrix is ~0.8 GB for 15k points; 𝒲(x) = w(x)𝒲 is computed from the dense row.
 
     Attributes:
         points: (1, N, 3) canonical points x.
-        weights: (1, N, N_B) w(x).
-        blend: (1, N, 3, E) M(x), or None when Δx_θ is not used.
+        skin_weights: (N, J) 𝒲(x).
+        top_index: (N, k) body vertices of the largest w(x) entries; top_weight: (N, k).
+        blend: (1, N, 3, E) M(x), or None without Δx_θ.
     """
 
     points: torch.Tensor
-    weights: torch.Tensor
-    blend: torch.Tensor | None
+    skin_weights: torch.Tensor
+    top_index: torch.Tensor
+    top_weight: torch.Tensor
+    blend: torch.Tensor | None = None
+
+
+# points per chunk of the weight field: bounds the (chunk, N_B) softmax in memory
+WEIGHT_CHUNK = 4096
 
 
 class GarmentSkinning(nn.Module):
@@ -140,56 +150,69 @@ class GarmentSkinning(nn.Module):
         self.weight_field = SkinningWeightField(config)
         self.pose_displacement = PoseDisplacement(config) if with_pose_displacement else None
 
-    def prepare(self, points: torch.Tensor) -> DrapeInputs:
-        """Evaluate the point MLPs at (N, 3) canonical points."""
-        x = points.reshape(1, -1, 3)
-        blend = self.pose_displacement.blend_matrices(x) if self.pose_displacement is not None else None
-        return DrapeInputs(points=x, weights=self.weight_field(x), blend=blend)
+    def prepare(self, body: BodyModel, points: torch.Tensor, top_k: int = 32) -> DrapeInputs:
+        """Evaluate the point MLPs at (N, 3) canonical points (no gradient w.r.t. them)."""
+        x = points.detach().reshape(-1, 3)
+        sw, ti, tw = [], [], []
+        for i in range(0, x.shape[0], WEIGHT_CHUNK):
+            w = self.weight_field(x[i : i + WEIGHT_CHUNK])
+            sw.append(w @ body.skinning_weights)
+            v, idx = w.topk(min(top_k, w.shape[-1]), dim=-1)
+            ti.append(idx)
+            tw.append(v / v.sum(-1, keepdim=True))
+        blend = self.pose_displacement.blend_matrices(x[None]) if self.pose_displacement is not None else None
+        return DrapeInputs(x[None], torch.cat(sw), torch.cat(ti), torch.cat(tw), blend)
 
     def forward(self, body: BodyModel, inputs: DrapeInputs, betas: torch.Tensor, pose: torch.Tensor,
                 body_out: BodyOutput | None = None, points: torch.Tensor | None = None) -> torch.Tensor:
-        """Drape canonical points (Eq. 6).
-
-        Args:
-            body: the body model (its 𝒲, B_s and transforms).
-            inputs: from :meth:`prepare`.
-            betas, pose: (B, ·) body parameters (pose relative to the canonical pose).
-            body_out: ``body(betas, pose, transl)`` when already computed (its transforms,
-                translation included, are used).
-            points: (1 or B, N, 3) points to use instead of ``inputs.points`` — e.g. the
-                differentiable-surface vertices, equal in value, carrying ∂x/∂z.
-
-        Returns:
-            (B, N, 3) posed points.
-        """
-        if body_out is None:
-            body_out = body(betas, pose)
-        x = inputs.points if points is None else points
-        w = inputs.weights
-        bs = body.shape_displacement(betas)                         # (B, N_B, 3)
-        x = x + torch.einsum("bnv,bvk->bnk", w.expand(bs.shape[0], -1, -1), bs)  # + Δx_β
-        if inputs.blend is not None:
-            e = self.pose_displacement.embed(pose)
-            x = x + torch.einsum("bnke,be->bnk", inputs.blend.expand(e.shape[0], -1, -1, -1), e)  # + Δx_θ
-        skin_w = w @ body.skinning_weights                          # 𝒲(x) = w(x) 𝒲
-        return linear_blend_skinning(x, skin_w, body_out.transforms)
+        """Drape canonical points (Eq. 6); see :func:`drape`."""
+        return drape(body, inputs, betas, pose, body_out, points, self.pose_displacement)
 
 
-def closest_vertex_skinning(body: BodyModel, points: torch.Tensor, betas: torch.Tensor,
-                            body_out: BodyOutput) -> torch.Tensor:
-    """The SMPLicit-style baseline: each point takes the skinning weights and shape
-    displacement of its closest canonical body vertex (mean body), no Δx_θ.
+def drape(body: BodyModel, inputs: DrapeInputs, betas: torch.Tensor, pose: torch.Tensor,
+          body_out: BodyOutput | None = None, points: torch.Tensor | None = None,
+          pose_displacement: PoseDisplacement | None = None) -> torch.Tensor:
+    """M_G(x, β, θ) = W(x + Δx_β(x) + Δx_θ(x), J(β), θ, 𝒲(x)).
 
     Args:
-        points: (N, 3) canonical points.
+        body: the body model (its B_s and transforms).
+        inputs: cached per-point quantities (:meth:`GarmentSkinning.prepare` or
+            :func:`closest_vertex_inputs`).
+        betas, pose: (B, ·) body parameters (pose relative to the canonical pose).
+        body_out: ``body(betas, pose, transl)`` when already computed (its transforms,
+            translation included, are used).
+        points: (1 or B, N, 3) points to use instead of ``inputs.points`` — e.g. the
+            differentiable-surface vertices, equal in value, carrying ∂x/∂z.
+        pose_displacement: Δx_θ's module when ``inputs.blend`` is set.
+
     Returns:
         (B, N, 3) posed points.
     """
+    if body_out is None:
+        body_out = body(betas, pose)
+    x = inputs.points if points is None else points
+    bs = body.shape_displacement(betas)                                  # (B, N_B, 3)
+    x = x + (bs[:, inputs.top_index] * inputs.top_weight[None, ..., None]).sum(2)  # + Δx_β = w(x) B_s(β)
+    if inputs.blend is not None and pose_displacement is not None:
+        e = pose_displacement.embed(pose)
+        x = x + torch.einsum("bnke,be->bnk", inputs.blend.expand(e.shape[0], -1, -1, -1), e)  # + Δx_θ
+    return linear_blend_skinning(x, inputs.skin_weights, body_out.transforms)
+
+
+def closest_vertex_inputs(body: BodyModel, points: torch.Tensor) -> DrapeInputs:
+    """The SMPLicit-style baseline as :class:`DrapeInputs`: each point takes the skinning
+    weights and shape displacement of its closest canonical body vertex (mean body), no Δx_θ."""
     from scipy.spatial import cKDTree
 
     with torch.no_grad():
         rest = body.rest_vertices(torch.zeros(1, body.num_betas, dtype=body.dtype, device=body.device))[0]
-        _, idx = cKDTree(rest.cpu().numpy()).query(points.detach().cpu().numpy())
-        nearest = torch.as_tensor(idx, dtype=torch.long, device=body.device)
-    bs = body.shape_displacement(betas)[:, nearest]                # (B, N, 3)
-    return linear_blend_skinning(points[None] + bs, body.skinning_weights[nearest], body_out.transforms)
+        _, idx = cKDTree(rest.cpu().numpy()).query(points.detach().reshape(-1, 3).cpu().numpy())
+    nearest = torch.as_tensor(idx, dtype=torch.long, device=body.device)
+    x = points.detach().reshape(1, -1, 3)
+    return DrapeInputs(x, body.skinning_weights[nearest], nearest[:, None], torch.ones(len(nearest), 1, dtype=x.dtype))
+
+
+def closest_vertex_skinning(body: BodyModel, points: torch.Tensor, betas: torch.Tensor,
+                            body_out: BodyOutput) -> torch.Tensor:
+    """The baseline draping of (N, 3) canonical points: (B, N, 3) posed points."""
+    return drape(body, closest_vertex_inputs(body, points), betas, None, body_out)

@@ -15,9 +15,14 @@ def make(anny_body, **kw):
 
 def test_weights_are_a_distribution(anny_body):
     sk = make(anny_body)
-    w = sk.weight_field(torch.rand(50, 3) - 0.5)
+    x = torch.rand(50, 3) - 0.5
+    w = sk.weight_field(x)
     assert w.shape == (50, anny_body.num_vertices) and (w >= 0).all()
     assert torch.allclose(w.sum(-1), torch.ones(50), atol=1e-5)
+    inp = sk.prepare(anny_body, x, top_k=8)
+    assert torch.allclose(inp.skin_weights, w @ anny_body.skinning_weights, atol=1e-6)
+    assert torch.allclose(inp.skin_weights.sum(-1), torch.ones(50), atol=1e-5)
+    assert inp.top_index.shape == (50, 8) and torch.allclose(inp.top_weight.sum(-1), torch.ones(50), atol=1e-5)
     assert positional_encoding(torch.zeros(4, 3), 3).shape == (4, 21)
 
 
@@ -27,9 +32,8 @@ def test_drape_with_body_weights_equals_body_lbs(anny_body):
     sk = make(body)  # Δx_θ starts at zero
     idx = torch.tensor([0, 500, 4000, 9000, 13000])
     mean = body(torch.zeros(1, 6)).canonical_vertices[0, idx]
-    onehot = torch.zeros(1, len(idx), body.num_vertices)
-    onehot[0, torch.arange(len(idx)), idx] = 1.0
-    inputs = DrapeInputs(points=mean[None], weights=onehot, blend=sk.pose_displacement.blend_matrices(mean[None]))
+    inputs = DrapeInputs(points=mean[None], skin_weights=body.skinning_weights[idx], top_index=idx[:, None],
+                         top_weight=torch.ones(len(idx), 1), blend=sk.pose_displacement.blend_matrices(mean[None]))
     g = torch.Generator().manual_seed(3)
     betas, pose = torch.randn(2, 6, generator=g), 0.3 * torch.randn(2, 31, 3, generator=g)
     out = body(betas, pose, torch.tensor([[0.0, 0.1, 2.0], [0.3, 0.0, 1.5]]))
