@@ -9,7 +9,7 @@ completed sequences in plan order and is rewritten (atomically) after each one.
 Splits: ``train`` sequences use training garments on motions of the training CMU subjects;
 ``test_hard`` sequences use unseen garments on motions of the held-out subjects
 (:func:`data.poses.is_held_out`). TEST EASY is not stored: it is the last 10 % of the frames of
-each train sequence (:func:`test_easy_frames`).
+each train sequence (:func:`easy_split_frames`).
 """
 from __future__ import annotations
 
@@ -70,7 +70,7 @@ CONFIGS: dict[str, MakeConfig] = {
 }
 
 
-def test_easy_frames(num_frames: int) -> slice:
+def easy_split_frames(num_frames: int) -> slice:
     """TEST EASY frames of a train sequence: its last 10 % (at least one frame)."""
     k = max(1, int(round(0.1 * num_frames)))
     return slice(num_frames - k, num_frames)

@@ -1,0 +1,120 @@
+"""`dig data make` killed mid-run resumes without duplicated or missing sequences; formats; show."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from data.formats import SequenceData, load_index, load_obj, load_sequence, save_obj, save_sequence
+from data.make import CONFIGS, plan, easy_split_frames
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _make_cmd(out):
+    return [sys.executable, "-m", "fitting.cli", "data", "make", "--config", "tiny", "--out", str(out)]
+
+
+def test_make_killed_then_resumed(tmp_path):
+    out = tmp_path / "ds"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(_make_cmd(out), cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        t0 = time.time()
+        while not list(out.glob("*/DONE")):
+            assert proc.poll() is None, "dig data make exited before finishing a sequence"
+            assert time.time() - t0 < 300, "no sequence finished in 5 minutes"
+            time.sleep(0.2)
+        os.killpg(proc.pid, signal.SIGKILL)  # interrupt it hard, in the middle of the second sequence
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    done_before = sorted(p.parent.name for p in out.glob("*/DONE"))
+    assert len(done_before) == 1
+    first = out / done_before[0] / "DONE"
+    stamp = first.stat().st_mtime_ns
+    # a half-written sequence left by the kill (or planted here) must be discarded and redone
+    (out / ".tmp_train_lower_000_trousers").mkdir(exist_ok=True)
+    (out / ".tmp_train_lower_000_trousers" / "frames.npz").write_bytes(b"partial")
+    r = subprocess.run(_make_cmd(out), cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "1 already done" in r.stdout
+    assert first.stat().st_mtime_ns == stamp  # the completed sequence was skipped, not redone
+    expected = [e["id"] for e in plan(CONFIGS["tiny"])]
+    index = load_index(out)
+    ids = [e["id"] for e in index]
+    assert ids == expected and len(set(ids)) == len(ids) == 2
+    assert sorted(p.name for p in out.iterdir() if p.is_dir()) == sorted(expected)  # no .tmp_ left
+    for e in index:
+        seq = load_sequence(out / e["id"])
+        assert seq.num_frames == e["num_frames"]
+        assert seq.num_frames + sum(seq.meta["dropped_frames"].values()) == CONFIGS["tiny"].frames
+        assert seq.frames["pose"].shape == (seq.num_frames, 31, 3)
+        assert seq.frames["betas"].shape == (seq.num_frames, 6)
+        assert seq.garment["family"] == e["family"] and seq.garment["class"] == e["class"]
+        assert np.isfinite(seq.frames["garment_vertices"]).all()
+    # a person can look at it
+    from fitting.cli import main
+
+    png = tmp_path / "show.png"
+    seq_dir = out / ids[0]
+    assert main(["data", "show", str(seq_dir), "--out", str(png), "--size", "120"]) == 0
+    import cv2
+
+    img = cv2.imread(str(png))
+    assert img is not None and img.shape[0] == 120 and (img < 250).any()
+    # a folder that is not a sequence: one-line error, exit 1, no image
+    bad = tmp_path / "bad.png"
+    assert main(["data", "show", str(tmp_path), "--out", str(bad)]) == 1
+    assert not bad.exists()
+
+
+def test_make_refuses_other_config(tmp_path):
+    out = tmp_path / "ds"
+    out.mkdir()
+    (out / "config.json").write_text(json.dumps({"make": {"n_upper": 99}, "drape": {}}))
+    from data.make import make_dataset
+
+    with pytest.raises(ValueError, match="another config"):
+        make_dataset(out, CONFIGS["tiny"])
+
+
+def test_sequence_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(10, 3))
+    f = np.array([[0, 1, 2], [2, 3, 4], [5, 6, 7], [7, 8, 9]])
+    frames = {"garment_vertices": rng.normal(size=(4, 10, 3)).astype(np.float32),
+              "betas": np.zeros((4, 6)), "pose": rng.normal(size=(4, 31, 3)), "transl": np.zeros((4, 3)),
+              "frame_index": np.array([0, 1, 3, 4])}
+    save_sequence(tmp_path / "s", SequenceData(v, f, {"family": "tshirt"}, frames, {"fps": 30}))
+    s = load_sequence(tmp_path / "s")
+    assert np.allclose(s.template_vertices, v, atol=1e-6) and np.array_equal(s.template_faces, f)
+    assert np.array_equal(s.frames["garment_vertices"], frames["garment_vertices"])
+    assert np.array_equal(s.frames["frame_index"], frames["frame_index"])
+    assert s.meta == {"fps": 30} and s.garment == {"family": "tshirt"}
+    with pytest.raises(ValueError, match="garment_vertices"):
+        save_sequence(tmp_path / "t", SequenceData(v, f, {}, {**frames, "garment_vertices": np.zeros((2, 9, 3))}, {}))
+    (tmp_path / "x.obj").write_text("v 0 0 0\nv 1 0 0\nf 1 2 7\n")
+    with pytest.raises(ValueError, match="x.obj"):
+        load_obj(tmp_path / "x.obj")
+    save_obj(tmp_path / "y.obj", v, f)
+    assert np.allclose(load_obj(tmp_path / "y.obj")[0], v, atol=1e-6)
+
+
+def test_plan_and_splits():
+    p = plan(CONFIGS["default"])
+    ids = [e["id"] for e in p]
+    assert len(ids) == len(set(ids))
+    train = [e for e in p if e["split"] == "train"]
+    assert sum(e["class"] == "upper" for e in train) >= 24 and sum(e["class"] == "lower" for e in train) >= 24
+    hard = [e for e in p if e["split"] == "test_hard"]
+    assert hard and not {e["garment_seed"] for e in hard} & {e["garment_seed"] for e in train}
+    assert CONFIGS["default"].frames >= 40
+    assert easy_split_frames(44) == slice(40, 44) and easy_split_frames(5) == slice(4, 5)
