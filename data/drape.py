@@ -34,7 +34,11 @@ class DrapeConfig:
         contact_ke, contact_kd, contact_mu: soft contact stiffness, damping, friction.
         contact_gap: detection slack of the collision pipeline on top of the radius (m).
         max_stretch: an edge longer than this × its rest length means the solver blew up.
-        max_inside: a frame with more than this fraction of garment vertices inside the body is dropped.
+        max_inside: a frame with more than this fraction of garment vertices deeper than
+            ``inside_depth`` inside the body is dropped. Shallow penetration (contact resolution,
+            cloth pinched where the posed body touches itself) is kept, and recorded in the stats:
+            it is what the interpenetration-aware pre-processing removes.
+        inside_depth: depth (m) beyond which a vertex inside the body counts for ``max_inside``.
         collide_every_substep: re-detect contacts before each substep (else once per frame); cloth
             that moves more than the contact gap within a frame otherwise passes into the body.
     """
@@ -55,7 +59,8 @@ class DrapeConfig:
     contact_mu: float = 0.3
     contact_gap: float = 0.01
     max_stretch: float = 4.0
-    max_inside: float = 0.02
+    max_inside: float = 0.05
+    inside_depth: float = 0.01
     collide_every_substep: bool = True
 
 
@@ -69,6 +74,7 @@ class DrapeResult:
         frame_index: (T,) index of each kept frame in the requested motion.
         dropped: reason → count ('blowup', 'inside').
         inside_fraction: (T,) fraction of garment vertices inside the body, per kept frame.
+        deep_inside_fraction: (T,) fraction deeper than ``DrapeConfig.inside_depth``, per kept frame.
         seconds_per_frame: wall time per simulated frame (settle frames included).
     """
 
@@ -79,6 +85,7 @@ class DrapeResult:
     frame_index: np.ndarray
     dropped: dict[str, int] = field(default_factory=dict)
     inside_fraction: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    deep_inside_fraction: np.ndarray = field(default_factory=lambda: np.zeros(0))
     seconds_per_frame: float = 0.0
 
 
@@ -209,7 +216,7 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
 
     edges, rest_len = edge_lengths(rv, tf)
     query = MeshQuery(rest, faces_b)
-    kept, kept_idx, inside_frac = [], [], []
+    kept, kept_idx, inside_frac, deep_frac = [], [], [], []
     dropped = {"blowup": 0, "inside": 0}
     good_q = s0.particle_q.numpy().copy()
     wm = body_mesh.mesh  # the warp mesh the collision pipeline reads
@@ -243,13 +250,16 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
             good_q = q.copy()
             if rec >= 0:
                 query.update(body_verts[k])
-                frac = float(query.contains(q).mean())
-                if frac > cfg.max_inside:
+                c = query.closest(q, sign="winding")
+                inside = c.sign < 0
+                deep = float((inside & (c.distance > cfg.inside_depth)).mean())
+                if deep > cfg.max_inside:
                     dropped["inside"] += 1
                 else:
                     kept.append(q.astype(np.float32))
                     kept_idx.append(rec)
-                    inside_frac.append(frac)
+                    inside_frac.append(float(inside.mean()))
+                    deep_frac.append(deep)
         if progress is not None:
             progress(k + 1)
     spf = (time.perf_counter() - t0) / len(all_b)
@@ -260,4 +270,5 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
         betas=np.repeat(betas.numpy()[None].astype(np.float32), len(idx), 0),
         pose=poses.numpy().astype(np.float32)[idx] if len(idx) else np.zeros((0,) + tuple(poses.shape[1:]), np.float32),
         transl=np.zeros((len(idx), 3), np.float32), frame_index=idx, dropped=dropped,
-        inside_fraction=np.asarray(inside_frac, dtype=np.float32), seconds_per_frame=spf)
+        inside_fraction=np.asarray(inside_frac, dtype=np.float32),
+        deep_inside_fraction=np.asarray(deep_frac, dtype=np.float32), seconds_per_frame=spf)

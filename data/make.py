@@ -158,7 +158,9 @@ def _make_one(entry: dict, cfg: MakeConfig, body, corpora, drape_cfg: DrapeConfi
         "interpenetration": {"measure": "fraction of garment vertices inside the posed body (winding number)",
                              "mean": float(inside.mean()) if len(inside) else None,
                              "max": float(inside.max()) if len(inside) else None,
-                             "last": float(inside[-1]) if len(inside) else None},
+                             "last": float(inside[-1]) if len(inside) else None,
+                             "deeper_than_depth_mean": float(res.deep_inside_fraction.mean()) if len(inside) else None,
+                             "depth": drape_cfg.inside_depth},
         "betas": betas.tolist(), "motion": motion_info, "drape_config": dataclasses.asdict(drape_cfg),
     }
     garment = {**params_to_json(params), "num_vertices": int(len(v)), "num_faces": int(len(f))}
