@@ -17,9 +17,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import warp as wp
+from dig_models.warp_setup import quiet_warp
 
-wp.config.quiet = True
+wp = quiet_warp()
 
 _FAR = 1.0e6  # "no distance limit" for the BVH queries (metres or normalised units alike)
 

@@ -54,6 +54,9 @@ def _interp(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor) -> torch.Tensor
 
 
 def _load_height_calibration() -> dict[str, torch.Tensor]:
+    from dig_models.warp_setup import quiet_warp
+
+    quiet_warp()  # importing anny initialises warp
     import anny.paths
 
     root = Path(anny.paths.get_anny_root_dir()) / "data" / "shape_calibration"

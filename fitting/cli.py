@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "dig_models.commands",
     "data.preprocess_commands",
     "data.commands",
+    "fitting.fit_command",
 )
 
 

@@ -63,14 +63,17 @@ class AnnyBody(BodyModel):
     """
 
     name = "anny"
+    # β = 0 sets every phenotype to 0.5, which is age ≈ 13 on Anny's scale; fits start
+    # from an adult (age phenotype 0.75 ≈ 25 years): β_age = logit(0.75)
+    typical_phenotype_betas = {PHENOTYPES.index("age"): math.log(3.0)}
 
     def __init__(self, rig: str = "cmu_mb", dtype: torch.dtype = torch.float32):
         super().__init__()
         if rig not in ANNY_RIGS:
             raise ValueError(f"Unknown Anny rig {rig!r}. Expected one of {', '.join(ANNY_RIGS)}")
-        import warp
+        from dig_models.warp_setup import quiet_warp
 
-        warp.config.quiet = True  # warp prints a banner on init otherwise; Anny inits it
+        quiet_warp()  # Anny initialises warp, which prints a banner otherwise
         import anny  # lazy: pulls in warp and builds its cache on first use
 
         self.rig = rig

@@ -57,6 +57,8 @@ class BodyModel(nn.Module):
     """
 
     name: str = "body"
+    # where a fit starts its shape: the mean body unless a backend knows better
+    typical_phenotype_betas: dict[int, float] = {}
     joint_names: list[str]
     parents: list[int]
     num_betas: int

@@ -1,0 +1,374 @@
+"""Fitting body and garments to a segmentation (paper Eq. 15), with Mitsuba masks.
+
+    L(β, θ, z) = Σ_c w_c L_IoU(render_c(M_G(MC(f(·, z)), β, θ), M_B(β, θ)), S_c)
+               + w_sil L_IoU(person silhouette) + w_kp L_kp + w_pose E_pose(θ) + w_shape E_shape(β)
+
+minimised with Adam over β, θ (global orientation included), the body translation t,
+a focal-length factor s (only without a camera file), and one latent z per garment.
+
+Stages (measured on the shipped example, see benchmarks/fit.py):
+
+| stage | optimises | why |
+|---|---|---|
+| ``global`` | t, θ_0, s | place the person before articulating: the silhouette IoU is flat otherwise |
+| ``body`` | + θ, β | articulate and shape the body against the person silhouette and body mask |
+| ``garments`` | + z | garments, with body and garments jointly (occlusions are real) |
+
+Garments are re-extracted by marching cubes every ``reextract_every`` iterations of the
+garment stage; between re-extractions, the vertices carry ∂x/∂z = −n ∂f/∂z
+(:func:`dig_models.meshing.differentiable_surface`) and the per-point skinning inputs are
+cached (:class:`dig_models.skinning.DrapeInputs`), so an iteration costs one SDF pass at
+the vertices, one body pass, one render and its backward.
+
+Camera: world = camera frame (OpenCV axes). The body model's y-up frame is brought into it
+by the global orientation, initialised to a half turn about x (upright, facing the camera).
+A focal factor s scales camera-frame x and y of every vertex, exactly equivalent to
+scaling fx, fy (occlusion is unaffected: depth does not change).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from dig_models.body import BodyModel
+from dig_models.garment_model import GarmentModel
+from dig_models.garment_space import denormalize, normalize
+from dig_models.meshing import MeshingConfig, differentiable_surface
+from dig_models.skinning import DrapeInputs, closest_vertex_inputs, drape
+from fitting.camera import Camera
+from fitting.inputs import Keypoints
+from fitting.labels import DIG_CLASSES
+from fitting.render import MaskRenderer, MeshInput, iou_per_class, soft_iou_loss
+
+logger = logging.getLogger(__name__)
+
+STAGES = ("global", "body", "garments")
+LABEL_OF = {"body": 0, "upper": 1, "lower": 2}  # render channels
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Args:
+        iters: total Adam iterations, split over the stages by ``stage_fractions``. (Default: 150)
+        stage_fractions: share of ``global``, ``body``, ``garments``. (Default: (0.2, 0.35, 0.45))
+        resolution: longest side of the rendered masks (the target is resampled). (Default: 256)
+        spp: samples per pixel of the differentiable render. (Default: 4)
+        lr_transl / lr_pose / lr_betas / lr_latent / lr_focal: Adam step sizes.
+        w_silhouette: weight of the whole-person IoU. (Default: 1.0)
+        w_keypoints: weight of the 2D keypoint term (pixels² / image diagonal², robust). (Default: 1.0)
+        w_pose_prior / w_shape_prior: prior weights. (Default: 0.02 / 0.01)
+        w_latent: ‖z − z̄‖² regulariser, keeps z in the learned space. (Default: 0.05)
+        mc_resolution: marching-cubes grid of the garments. (Default: 129)
+        reextract_every: iterations between garment re-extractions. (Default: 5)
+        top_k: sparse w(x) entries kept per garment vertex. (Default: 32)
+        seed: render-noise seed. (Default: 0)
+    """
+
+    iters: int = 150
+    stage_fractions: tuple[float, float, float] = (0.2, 0.35, 0.45)
+    resolution: int = 256
+    spp: int = 4
+    lr_transl: float = 0.02
+    lr_pose: float = 0.03
+    lr_betas: float = 0.05
+    lr_latent: float = 0.01
+    lr_focal: float = 0.01
+    w_silhouette: float = 1.0
+    w_keypoints: float = 1.0
+    w_pose_prior: float = 0.02
+    w_shape_prior: float = 0.01
+    w_latent: float = 0.05
+    mc_resolution: int = 129
+    reextract_every: int = 5
+    top_k: int = 32
+    seed: int = 0
+
+    def stage_iters(self, with_garments: bool = True) -> list[int]:
+        """Iterations of each stage; without garments the last stage's share goes to ``body``."""
+        fr = list(self.stage_fractions)
+        if not with_garments:
+            fr = [fr[0], fr[1] + fr[2], 0.0]
+        n = [int(round(self.iters * f)) for f in fr]
+        last = 2 if with_garments else 1
+        n[last] = max(0, self.iters - sum(n[:last]))
+        return n
+
+
+@dataclass
+class BodyParams:
+    """Optimised body parameters (batch 1) and the focal factor."""
+
+    betas: torch.Tensor        # (1, nb)
+    pose: torch.Tensor         # (1, J, 3) axis-angle, relative to the canonical pose
+    transl: torch.Tensor       # (1, 3) camera frame
+    log_focal: torch.Tensor    # () log of the focal factor s
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        return {"betas": self.betas, "pose": self.pose, "transl": self.transl, "log_focal": self.log_focal}
+
+
+@dataclass
+class GarmentState:
+    """One garment being fitted: its model, latent, and the current extraction's caches."""
+
+    model: GarmentModel
+    z: torch.Tensor                      # (D,) latent, optimised
+    vertices: torch.Tensor | None = None  # (V, 3) canonical metres of the last extraction
+    faces: torch.Tensor | None = None
+    normals_n: torch.Tensor | None = None  # (V, 3) ∇f in normalised space
+    inputs: DrapeInputs | None = None
+    extractions: int = 0
+
+
+@dataclass
+class FitResult:
+    """What :func:`fit` returns; tensors detached, camera frame."""
+
+    body: BodyParams
+    garments: dict[str, GarmentState]
+    body_vertices: torch.Tensor
+    garment_vertices: dict[str, torch.Tensor]
+    camera: Camera
+    masks: torch.Tensor                    # (H, W, 3) final render
+    target: torch.Tensor                   # (H, W, 3)
+    iou: dict[str, float]
+    history: list[dict[str, float]] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def default_camera(width: int, height: int) -> Camera:
+    """Without CAMERA.json: square pixels, f = 1.2 × the longer side (≈ 45° across it), centred."""
+    f = 1.2 * max(width, height)
+    return Camera(f, f, width / 2, height / 2, width, height)
+
+
+def initial_body(body: BodyModel, target: torch.Tensor, camera: Camera, init: dict | None = None,
+                 keypoints: Keypoints | None = None) -> BodyParams:
+    """Upright and facing the camera, placed and sized from the person's bounding box
+    (or ``init`` values where given): depth = f · 1.7 m / box height."""
+    person = target.sum(-1) > 0.5
+    ys, xs = torch.nonzero(person, as_tuple=True)
+    h_px = float(ys.max() - ys.min() + 1)
+    cy_px, cx_px = float(ys.float().mean()), float(xs.float().mean())
+    depth = camera.fy * 1.65 / max(h_px, 1.0)
+    transl = torch.tensor([[(cx_px - camera.cx) * depth / camera.fx, (cy_px - camera.cy) * depth / camera.fy, depth]])
+    pose = torch.zeros(1, body.num_joints, 3)
+    pose[0, 0] = torch.tensor([math.pi, 0.0, 0.0])  # y-up body frame → y-down camera, facing −z
+    betas = torch.zeros(1, body.num_betas)
+    for i, v in body.typical_phenotype_betas.items():
+        betas[0, i] = v
+    if init:
+        if "betas" in init:
+            betas = torch.as_tensor(init["betas"], dtype=torch.float32).reshape(1, -1)
+        if "pose" in init:
+            pose = torch.as_tensor(init["pose"], dtype=torch.float32).reshape(1, body.num_joints, 3)
+        if "transl" in init:
+            transl = torch.as_tensor(init["transl"], dtype=torch.float32).reshape(1, 3)
+    return BodyParams(betas.clone(), pose.clone(), transl.clone(), torch.zeros(()))
+
+
+class Fitter:
+    """Runs the staged optimisation for one image.
+
+    Args:
+        body: body model; garments: {class: GarmentModel} to fit (may be empty).
+        target: (H, W, 3) float masks of body, upper, lower at the render resolution.
+        camera: at the render resolution; optimise_focal: fit the focal factor.
+        config: :class:`FitConfig`; pose_prior / shape_prior: energies (modules) or None.
+        keypoints: 2D keypoints at the render resolution, or None.
+        init: ``--body-init`` values.
+    """
+
+    def __init__(self, body: BodyModel, garments: dict[str, GarmentModel], target: torch.Tensor, camera: Camera,
+                 config: FitConfig = FitConfig(), pose_prior=None, shape_prior=None, keypoints: Keypoints | None = None,
+                 init: dict | None = None, optimise_focal: bool = False, device: str = "auto", progress=None):
+        self.body, self.config, self.camera = body, config, camera
+        self.target = target
+        self.pose_prior, self.shape_prior = pose_prior, shape_prior
+        self.keypoints = keypoints
+        self.optimise_focal = optimise_focal
+        self.renderer = MaskRenderer(camera, num_classes=3, spp=config.spp, device=device)
+        self.params = initial_body(body, target, camera, init, keypoints)
+        self.garments = {g: GarmentState(m, m.mean_latent.clone()) for g, m in garments.items()}
+        self.meshing = MeshingConfig(config.mc_resolution, 17 if (config.mc_resolution - 1) % 16 == 0 else config.mc_resolution)
+        self.history: list[dict[str, float]] = []
+        self.seconds: dict[str, float] = {}
+        self.timing = {"marching_cubes": 0.0, "skinning_mlps": 0.0, "sdf": 0.0, "body": 0.0, "render": 0.0,
+                       "backward": 0.0}
+        self.progress = progress
+        self._kp_index = None
+        if keypoints is not None:
+            self._kp_index = torch.tensor([body.joint_index(j) for j in keypoints.joints])
+            self._kp_xy = torch.as_tensor(keypoints.xy, dtype=torch.float32)
+            self._kp_conf = torch.as_tensor(keypoints.confidence, dtype=torch.float32)
+        # classes present in the target weigh in the IoU; absent ones are ignored by soft_iou_loss
+        self._class_weights = torch.ones(3)
+
+    # ---------------------------------------------------------------- garments
+    def _extract(self, g: GarmentState) -> None:
+        """Marching cubes of f(·, z) and the per-vertex caches."""
+        t = time.perf_counter()
+        mesh = g.model.canonical_mesh(g.z, self.meshing)
+        self.timing["marching_cubes"] += time.perf_counter() - t
+        if mesh.vertices.shape[0] == 0:
+            g.vertices, g.faces, g.inputs = None, None, None
+            return
+        t = time.perf_counter()
+        xn = normalize(mesh.vertices, g.model.garment_class)
+        _, grad = g.model.sdf.value_and_normal(xn, g.z.detach())
+        with torch.no_grad():
+            if g.model.skinning is not None:
+                g.inputs = g.model.skinning.prepare(self.body, mesh.vertices, top_k=self.config.top_k)
+            else:
+                g.inputs = closest_vertex_inputs(self.body, mesh.vertices)
+        self.timing["skinning_mlps"] += time.perf_counter() - t
+        g.vertices, g.faces, g.normals_n = mesh.vertices, mesh.faces, grad.detach()
+        g.extractions += 1
+
+    def _garment_points(self, g: GarmentState, with_latent_grad: bool) -> torch.Tensor:
+        """(1, V, 3) canonical vertices; with ∂x/∂z when the latent is optimised."""
+        if not with_latent_grad:
+            return g.vertices[None]
+        t = time.perf_counter()
+        xn = normalize(g.vertices, g.model.garment_class)
+        f = g.model.sdf(xn, g.z)
+        xs = differentiable_surface(xn, f, g.normals_n)
+        self.timing["sdf"] += time.perf_counter() - t
+        return denormalize(xs, g.model.garment_class)[None]
+
+    # ------------------------------------------------------------------- step
+    def _to_camera(self, v: torch.Tensor) -> torch.Tensor:
+        s = torch.exp(self.params.log_focal)
+        return torch.cat([v[..., :2] * s, v[..., 2:]], dim=-1)
+
+    def render_all(self, stage: str, it: int):
+        p = self.params
+        t = time.perf_counter()
+        out = self.body(p.betas, p.pose, p.transl)
+        self.timing["body"] += time.perf_counter() - t
+        meshes = [MeshInput(self._to_camera(out.vertices[0]), self.body.faces, LABEL_OF["body"])]
+        posed = {}
+        if stage == "garments":
+            for name, g in self.garments.items():
+                if g.vertices is None:
+                    continue
+                x = self._garment_points(g, with_latent_grad=True)
+                v = drape(self.body, g.inputs, p.betas, p.pose, out, x,
+                          g.model.skinning.pose_displacement if g.model.skinning is not None else None)[0]
+                posed[name] = v
+                meshes.append(MeshInput(self._to_camera(v), g.faces, LABEL_OF[name]))
+        t = time.perf_counter()
+        masks = self.renderer.render(meshes, seed=self.config.seed * 100003 + it)
+        self.timing["render"] += time.perf_counter() - t
+        return out, posed, masks
+
+    def loss(self, stage: str, out, masks) -> tuple[torch.Tensor, dict[str, float]]:
+        c, p = self.config, self.params
+        terms = {}
+        if stage == "garments" or not self.garments:
+            terms["iou"] = soft_iou_loss(masks, self.target, self._class_weights)
+        # before the garments are fitted, the body alone explains the whole person silhouette
+        person_pred = 1.0 - torch.prod(1.0 - masks, dim=-1, keepdim=True)
+        person_tgt = self.target.amax(-1, keepdim=True)
+        terms["silhouette"] = c.w_silhouette * soft_iou_loss(person_pred, person_tgt)
+        if self._kp_index is not None and c.w_keypoints > 0:
+            j = self._to_camera(out.joints[0, self._kp_index])
+            uv = self.camera.project(j)
+            d2 = ((uv - self._kp_xy) ** 2).sum(-1) / (self.camera.width ** 2 + self.camera.height ** 2)
+            sigma2 = 0.02 ** 2  # Geman-McClure: robust to wrong detections
+            terms["keypoints"] = c.w_keypoints * (self._kp_conf * d2 * sigma2 / (d2 + sigma2)).sum() / sigma2 / len(d2)
+        if self.pose_prior is not None and stage != "global":
+            terms["pose_prior"] = c.w_pose_prior * self.pose_prior.energy(p.pose).mean()
+        if self.shape_prior is not None and stage != "global":
+            terms["shape_prior"] = c.w_shape_prior * self.shape_prior.energy(p.betas).mean()
+        if stage == "garments":
+            for g in self.garments.values():
+                terms[f"latent_{g.model.garment_class}"] = c.w_latent * ((g.z - g.model.mean_latent) ** 2).sum()
+        total = sum(terms.values())
+        return total, {k: float(v.detach()) for k, v in terms.items()}
+
+    def _optimizer(self, stage: str) -> torch.optim.Optimizer:
+        c, p = self.config, self.params
+        groups = [{"params": [p.transl], "lr": c.lr_transl}]
+        rot_root = p.pose  # the whole pose tensor; joints other than the root are masked below in `global`
+        groups.append({"params": [rot_root], "lr": c.lr_pose})
+        if self.optimise_focal:
+            groups.append({"params": [p.log_focal], "lr": c.lr_focal})
+        if stage in ("body", "garments"):
+            groups.append({"params": [p.betas], "lr": c.lr_betas})
+        if stage == "garments":
+            groups.append({"params": [g.z for g in self.garments.values()], "lr": c.lr_latent})
+        return torch.optim.Adam(groups)
+
+    def run(self) -> FitResult:
+        c = self.config
+        for t in self.params.tensors().values():
+            t.requires_grad_(True)
+        for g in self.garments.values():
+            g.z.requires_grad_(True)
+        it_global = 0
+        for stage, n in zip(STAGES, c.stage_iters(bool(self.garments))):
+            if stage == "garments" and not self.garments:
+                continue
+            t_stage = time.perf_counter()
+            opt = self._optimizer(stage)
+            for i in range(n):
+                if stage == "garments" and i % c.reextract_every == 0:
+                    for g in self.garments.values():
+                        self._extract(g)
+                out, _, masks = self.render_all(stage, it_global)
+                total, terms = self.loss(stage, out, masks)
+                opt.zero_grad()
+                t = time.perf_counter()
+                total.backward()
+                self.timing["backward"] += time.perf_counter() - t
+                if stage == "global":
+                    self.params.pose.grad[:, 1:] = 0.0  # only the global orientation moves
+                for prm in [self.params.pose, self.params.betas, self.params.transl]:
+                    if prm.grad is not None:
+                        torch.nan_to_num_(prm.grad, nan=0.0, posinf=0.0, neginf=0.0)
+                opt.step()
+                terms.update(stage=STAGES.index(stage), iteration=it_global, total=float(total))
+                self.history.append(terms)
+                if self.progress is not None:
+                    self.progress(stage, i, n, terms)
+                it_global += 1
+            self.seconds[stage] = time.perf_counter() - t_stage
+        return self._result()
+
+    @torch.no_grad()
+    def _result(self) -> FitResult:
+        p = self.params
+        stage = "garments" if self.garments else "body"
+        if self.garments:
+            for g in self.garments.values():
+                self._extract(g)
+        out, posed, _ = self.render_all(stage, 10 ** 6)
+        masks = self.renderer.render_target(
+            [MeshInput(self._to_camera(out.vertices[0]), self.body.faces, 0)]
+            + [MeshInput(self._to_camera(v), self.garments[k].faces, LABEL_OF[k]) for k, v in posed.items()], spp=32)
+        iou = iou_per_class(masks, self.target)
+        ious = {name: float(iou[i]) for i, name in enumerate(DIG_CLASSES) if not math.isnan(float(iou[i]))}
+        cam = self.camera
+        s = float(torch.exp(p.log_focal))
+        fitted_camera = Camera(cam.fx * s, cam.fy * s, cam.cx, cam.cy, cam.width, cam.height)
+        detached = BodyParams(*(t.detach().clone() for t in (p.betas, p.pose, p.transl, p.log_focal)))
+        self.seconds.update({f"{k}_s": v for k, v in self.timing.items()})
+        return FitResult(detached, self.garments, out.vertices[0].detach(), {k: v.detach() for k, v in posed.items()},
+                         fitted_camera, masks, self.target, ious, self.history, dict(self.seconds))
+
+
+def resize_labels(labels: np.ndarray, max_side: int) -> np.ndarray:
+    """Nearest-neighbour resampling of an (H, W) label map so its longer side is ``max_side``."""
+    import cv2
+
+    h, w = labels.shape
+    s = max_side / max(h, w)
+    if abs(s - 1.0) < 1e-9:
+        return labels
+    return cv2.resize(labels, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_NEAREST)

@@ -1,0 +1,144 @@
+"""Writing a fit's outputs: meshes, parameters, report and pictures, all or nothing.
+
+Files (camera frame, metres): ``body.obj``, ``upper.obj``, ``lower.obj``,
+``upper_canonical.obj``, ``lower_canonical.obj``, ``params.json``, ``report.json``,
+``overlay.png``, ``masks.png`` (rows: body, upper, lower; columns: target | fit |
+difference), ``loss.png``. They are written into a hidden temporary folder beside the
+output folder and moved in only when all exist, so a failed run leaves nothing behind.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fitting.fit import FitResult
+
+CLASS_COLOURS = np.array([[230, 180, 140], [60, 120, 220], [220, 80, 60]], dtype=np.float32)  # body, upper, lower (RGB)
+
+
+def write_obj(path: Path, vertices: torch.Tensor, faces: torch.Tensor) -> None:
+    v = vertices.detach().cpu().numpy().astype(np.float64)
+    f = faces.detach().cpu().numpy().astype(np.int64) + 1
+    with open(path, "w") as fh:
+        fh.write("# DIG fit output: camera frame (OpenCV axes), metres\n")
+        np.savetxt(fh, v, fmt="v %.6f %.6f %.6f")
+        np.savetxt(fh, f, fmt="f %d %d %d")
+
+
+def _write_png(path: Path, rgb: np.ndarray) -> None:
+    import cv2
+
+    if not cv2.imwrite(str(path), cv2.cvtColor(np.clip(rgb, 0, 255).astype(np.uint8), cv2.COLOR_RGB2BGR)):
+        raise OSError(f"{path}: could not write the image")
+
+
+def colourise(masks: np.ndarray) -> np.ndarray:
+    """(H, W, 3) class masks → (H, W, 3) RGB picture, background black."""
+    return np.einsum("hwc,ck->hwk", np.clip(masks, 0, 1), CLASS_COLOURS)
+
+
+def overlay_image(result: FitResult, photo: np.ndarray | None, size: tuple[int, int]) -> np.ndarray:
+    """The fitted classes at 60 % opacity over the photo (or the target label map)."""
+    import cv2
+
+    w, h = size
+    fit = cv2.resize(colourise(result.masks.cpu().numpy()), (w, h), interpolation=cv2.INTER_LINEAR)
+    cover = cv2.resize(result.masks.cpu().numpy().sum(-1).clip(0, 1), (w, h), interpolation=cv2.INTER_LINEAR)[..., None]
+    base = photo.astype(np.float32) if photo is not None else \
+        0.6 * cv2.resize(colourise(result.target.cpu().numpy()), (w, h), interpolation=cv2.INTER_NEAREST)
+    return base * (1 - 0.6 * cover) + 0.6 * cover * fit
+
+
+def masks_image(result: FitResult) -> np.ndarray:
+    """Rows body / upper / lower; columns target | fit | difference (red: missing, blue: extra)."""
+    t = result.target.cpu().numpy()
+    p = result.masks.cpu().numpy().clip(0, 1)
+    rows = []
+    for c in range(3):
+        grey = lambda m: np.repeat(255 * m[..., None], 3, -1)  # noqa: E731
+        diff = np.zeros(t.shape[:2] + (3,), np.float32)
+        diff[..., 0] = 255 * np.clip(t[..., c] - p[..., c], 0, 1)
+        diff[..., 2] = 255 * np.clip(p[..., c] - t[..., c], 0, 1)
+        sep = np.full((t.shape[0], 2, 3), 128.0)
+        rows.append(np.concatenate([grey(t[..., c]), sep, grey(p[..., c]), sep, diff], axis=1))
+    sep = np.full((2, rows[0].shape[1], 3), 128.0)
+    return np.concatenate([rows[0], sep, rows[1], sep, rows[2]], axis=0)
+
+
+def loss_image(history: list[dict], size: tuple[int, int] = (640, 360)) -> np.ndarray:
+    """Loss curves (total and each term) with stage boundaries, drawn with OpenCV."""
+    import cv2
+
+    w, h = size
+    img = np.full((h, w, 3), 255, np.uint8)
+    if not history:
+        return img
+    keys = sorted({k for rec in history for k in rec if k not in ("stage", "iteration")}, key=lambda k: k != "total")
+    n = len(history)
+    vmax = max(max(rec.get(k, 0.0) for rec in history) for k in keys) or 1.0
+    pad = 30
+    colours = [(0, 0, 0), (220, 60, 60), (60, 120, 220), (40, 160, 60), (200, 120, 0), (140, 60, 200), (0, 160, 160),
+               (120, 120, 120)]
+    for i in range(1, n):
+        if history[i]["stage"] != history[i - 1]["stage"]:
+            x = pad + int((w - 2 * pad) * i / max(n - 1, 1))
+            cv2.line(img, (x, pad), (x, h - pad), (200, 200, 200), 1)
+    for ki, k in enumerate(keys):
+        pts = [(pad + int((w - 2 * pad) * i / max(n - 1, 1)), h - pad - int((h - 2 * pad) * rec.get(k, 0.0) / vmax))
+               for i, rec in enumerate(history) if k in rec]
+        if len(pts) > 1:
+            cv2.polylines(img, [np.array(pts, np.int32)], False, colours[ki % len(colours)], 1, cv2.LINE_AA)
+        cv2.putText(img, k, (pad + 5, pad + 14 * ki + 10), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colours[ki % len(colours)], 1)
+    cv2.putText(img, f"iterations 0..{n - 1}, max {vmax:.3f}", (pad, h - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    return img[..., ::-1].copy()  # BGR drawing → RGB
+
+
+def write_outputs(out_dir: str | Path, result: FitResult, body_model_name: str, body_faces: torch.Tensor,
+                  extra_params: dict, extra_report: dict, photo: np.ndarray | None, image_size: tuple[int, int]) -> None:
+    """Write every output of a fit into ``out_dir`` (created), all or nothing."""
+    out_dir = Path(out_dir)
+    tmp = out_dir.parent / f".{out_dir.name}.partial-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir(parents=True)
+    try:
+        write_obj(tmp / "body.obj", result.body_vertices, body_faces)
+        garments = {}
+        for name, g in result.garments.items():
+            if name in result.garment_vertices:
+                write_obj(tmp / f"{name}.obj", result.garment_vertices[name], g.faces)
+                write_obj(tmp / f"{name}_canonical.obj", g.vertices, g.faces)
+            garments[name] = {"z": g.z.detach().tolist(), "extractions": g.extractions,
+                              "vertices": int(g.vertices.shape[0]) if g.vertices is not None else 0}
+        b = result.body
+        params = {
+            "body_model": body_model_name,
+            "body": {"betas": b.betas[0].tolist(), "pose": b.pose[0].tolist(), "transl": b.transl[0].tolist()},
+            "garments": {k: {"z": v["z"]} for k, v in garments.items()},
+            "camera": result.camera.to_dict(),
+            **extra_params,
+        }
+        report = {
+            "iou": result.iou,
+            "mean_iou": float(np.mean(list(result.iou.values()))) if result.iou else None,
+            "iterations": len(result.history),
+            "seconds": result.seconds,
+            "final_losses": {k: v for k, v in result.history[-1].items()} if result.history else {},
+            "garments": garments,
+            **extra_report,
+        }
+        (tmp / "params.json").write_text(json.dumps(params, indent=2))
+        (tmp / "report.json").write_text(json.dumps(report, indent=2))
+        _write_png(tmp / "overlay.png", overlay_image(result, photo, image_size))
+        _write_png(tmp / "masks.png", masks_image(result))
+        _write_png(tmp / "loss.png", loss_image(result.history))
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for f in sorted(tmp.iterdir()):
+            os.replace(f, out_dir / f.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
