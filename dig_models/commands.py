@@ -9,6 +9,8 @@ import importlib
 
 TRAIN_MODULES: tuple[str, ...] = (
     "dig_models.pose_prior_train",
+    "dig_models.train_sdf",
+    "dig_models.train_skinning",
 )
 
 

@@ -1,0 +1,432 @@
+"""Training of the garment skinning model (paper Sec. 3.2–3.3): ``dig train blend`` and ``dig train deform``.
+
+1. **blend** — the weight field w(x) (a softmax over the body's N_B vertices) with
+   KL(w̄ ‖ w) (:func:`dig_models.losses.skinning_kl`) to the sparse targets of every train
+   sequence's ``skin_targets.npz`` (template vertices, points on M_clean and near it).
+2. **deform** — the pose displacement Δx_θ, w(x) frozen, on the TRAIN frames of the train
+   sequences (TEST EASY, the last 10 %, is held out: :func:`data.make.easy_split_frames`):
+
+       λ_deform L_deform + λ_interp L_interp + λ_order L_order,   λ = 1, 0.1, 0.01   (Eq. 11)
+
+   * L_deform: L1 between M_G(template vertex) and its recorded position, plus
+     |Δx_θ(x) − Δx_θ(x_c)| for off-surface points x (M_clean and near-shell points of
+     ``skin_targets.npz``) and their closest template vertex x_c;
+   * L_interp: max(0, ε_SDF − SDF_B(x̂)) on the draped template vertices and shell points,
+     SDF_B of the posed body from :class:`data.mesh_queries.MeshQuery` (refit per frame);
+   * L_order: pairs of M_clean points that share their closest template vertex ψ, ordered
+     by the canonical body SDF; the loss is on the *draped* points' posed body SDF (the
+     paper writes SDF_B(x + Δx_θ(x)); with the body posed as well this checks the same
+     order where it matters, after skinning).
+
+Per sequence, what depends only on canonical points (𝒲(x) = w(x)𝒲 and Δx_β(x) = w(x)B_s(β),
+one β per sequence) is computed once with the frozen w, so a step costs the Δx_θ MLPs, LBS
+and the body-SDF queries. Adam lr 1e-3 (the paper's), halved at 60 % and 85 % of the run.
+Both trainers checkpoint atomically into their run folder and resume with ``--resume``.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dig_models.train_sdf import DEFAULT_DATA, atomic_torch_save, load_checkpoint, train_sequences
+
+
+@dataclass(frozen=True)
+class BlendTrainConfig:
+    """Args:
+        garment_class: ``'upper'`` or ``'lower'``.
+        weight_width / weight_depth / weight_freqs: the w(x) MLP. (Default: 128 / 4 / 4; the
+            13,718-wide output layer dominates the file size: 128 → 3.5 MB in fp16)
+        steps: (Default: 2000); batch_points: points per step. (Default: 1024)
+        lr: Adam. (Default: 1e-3); seed: (Default: 0); checkpoint_seconds: (Default: 120)
+    """
+
+    garment_class: str
+    weight_width: int = 128
+    weight_depth: int = 4
+    weight_freqs: int = 4
+    steps: int = 2000
+    batch_points: int = 1024
+    lr: float = 1e-3
+    seed: int = 0
+    checkpoint_seconds: float = 120.0
+
+
+@dataclass(frozen=True)
+class DeformTrainConfig:
+    """Args:
+        garment_class: ``'upper'`` or ``'lower'``.
+        pose_embedding / pose_width / pose_depth / pose_freqs: the Δx_θ MLPs. (Default: 32 / 128 / 3 / 6)
+        steps: (Default: 2000)
+        frames_per_step: frames of one sequence per step. (Default: 4)
+        surface_points: template vertices per step. (Default: 1024)
+        off_points: off-surface points per step (consistency term). (Default: 512)
+        interp_points: shell points per step for L_interp, besides the template vertices. (Default: 512)
+        order_pairs: L_order pairs per step. (Default: 512)
+        lambda_deform / lambda_interp / lambda_order: (Default: 1 / 0.1 / 0.01, the paper's)
+        epsilon_sdf: ε_SDF of L_interp, metres. (Default: 0.003)
+        order_min_gap: pairs whose canonical body SDFs differ by more than this (m). (Default: 0.004)
+        lr: Adam. (Default: 1e-3); seed; checkpoint_seconds.
+    """
+
+    garment_class: str
+    pose_embedding: int = 32
+    pose_width: int = 128
+    pose_depth: int = 3
+    pose_freqs: int = 6
+    steps: int = 2000
+    frames_per_step: int = 4
+    surface_points: int = 1024
+    off_points: int = 512
+    interp_points: int = 512
+    order_pairs: int = 512
+    lambda_deform: float = 1.0
+    lambda_interp: float = 0.1
+    lambda_order: float = 0.01
+    epsilon_sdf: float = 0.003
+    order_min_gap: float = 0.004
+    lr: float = 1e-3
+    seed: int = 0
+    checkpoint_seconds: float = 120.0
+
+
+def _check_class(c: str) -> None:
+    if c not in ("upper", "lower"):
+        raise ValueError(f"--garment must be 'upper' or 'lower', got {c!r}")
+
+
+def load_skin_targets(seq: dict) -> dict[str, np.ndarray]:
+    """``points`` (P, 3), ``indices`` (P, k), ``weights`` (P, k), ``n_template`` of one sequence."""
+    path = seq["path"] / "skin_targets.npz"
+    try:
+        with np.load(path) as z:
+            return {"points": z["points"].astype(np.float32), "indices": z["indices"].astype(np.int64),
+                    "weights": z["weights"].astype(np.float32), "n_template": int(z["n_template"]),
+                    "n_surface": int(z["n_surface"])}
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: not found (run `dig preprocess`)") from None
+    except (KeyError, ValueError, OSError) as e:
+        raise ValueError(f"{path}: not a valid skinning-target file ({type(e).__name__}: {e})") from None
+
+
+class _Trainer:
+    """Step counting, tqdm, timed atomic checkpoints and resume shared by both trainers."""
+
+    def __init__(self, run_dir: Path, ids: list[str], cfg, modules: dict, opt, sched, resume: bool, desc: str,
+                 progress: bool):
+        from tqdm import tqdm
+
+        self.run_dir, self.ids, self.cfg, self.modules, self.opt, self.sched = run_dir, ids, cfg, modules, opt, sched
+        self.ck_path = run_dir / "checkpoint.pt"
+        self.rng = np.random.default_rng(cfg.seed)
+        self.step, self.elapsed, self.history = 0, 0.0, []
+        if resume and self.ck_path.is_file():
+            ck = load_checkpoint(self.ck_path, ids)
+            for k, m in modules.items():
+                m.load_state_dict(ck["modules"][k])
+            opt.load_state_dict(ck["optimizer"]); sched.load_state_dict(ck["scheduler"])
+            self.rng.bit_generator.state = ck["rng"]
+            torch.set_rng_state(ck["torch_rng"])
+            self.step, self.elapsed, self.history = ck["step"], ck["elapsed"], ck["history"]
+            print(f"resuming {self.ck_path} at step {self.step}/{cfg.steps}", file=sys.stderr)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        self.t0, self.t_last = time.time() - self.elapsed, time.time()
+        self.bar = tqdm(total=cfg.steps, initial=self.step, desc=desc, unit="step", disable=not progress)
+        self.terms: dict[str, float] = {}
+
+    @property
+    def done(self) -> bool:
+        return self.step >= self.cfg.steps
+
+    def save(self) -> None:
+        atomic_torch_save({"modules": {k: m.state_dict() for k, m in self.modules.items()},
+                           "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
+                           "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                           "step": self.step, "elapsed": self.elapsed, "history": self.history,
+                           "garment_ids": self.ids, "config": asdict(self.cfg)}, self.ck_path)
+
+    def update(self, terms: dict[str, torch.Tensor]) -> None:
+        self.opt.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        self.opt.step(); self.sched.step()
+        self.step += 1
+        self.terms = {k: float(v) for k, v in terms.items()}
+        if self.step % 25 == 0 or self.done:
+            self.history.append({"step": self.step, **self.terms})
+            self.bar.set_postfix({k: f"{v:.4g}" for k, v in self.terms.items()})
+        self.bar.update(1)
+        self.elapsed = time.time() - self.t0
+        if time.time() - self.t_last > self.cfg.checkpoint_seconds:
+            self.save(); self.t_last = time.time()
+
+    def finish(self) -> None:
+        self.bar.close()
+        self.elapsed = time.time() - self.t0
+        self.save()
+
+
+def _schedule(opt, steps: int):
+    return torch.optim.lr_scheduler.MultiStepLR(opt, [int(0.6 * steps), int(0.85 * steps)], 0.5)
+
+
+def _skinning_config(body, blend: BlendTrainConfig, deform: DeformTrainConfig | None = None):
+    from dig_models.skinning import SkinningConfig
+
+    kw = {} if deform is None else {"pose_embedding": deform.pose_embedding, "pose_width": deform.pose_width,
+                                    "pose_depth": deform.pose_depth, "pose_freqs": deform.pose_freqs}
+    return SkinningConfig(num_body_vertices=body.num_vertices, num_pose_joints=body.num_joints - 1,
+                          weight_width=blend.weight_width, weight_depth=blend.weight_depth,
+                          weight_freqs=blend.weight_freqs, **kw)
+
+
+# ---------------------------------------------------------------------- blend
+def train_blend(cfg: BlendTrainConfig, data_dir, run_dir, out, body, resume: bool = False, progress: bool = True,
+                command: str = "") -> dict:
+    """Train w(x) with KL to w̄(x); write a skinning file without Δx_θ to ``out``."""
+    from dig_models.garment_model import save_skinning
+    from dig_models.losses import skinning_kl
+    from dig_models.skinning import GarmentSkinning
+
+    _check_class(cfg.garment_class)
+    seqs = train_sequences(data_dir, cfg.garment_class, need=("skin_targets.npz", "preprocess.json"))
+    ids = [s["id"] for s in seqs]
+    tg = [load_skin_targets(s) for s in seqs]
+    pts = torch.from_numpy(np.concatenate([t["points"] for t in tg]))
+    idx = torch.from_numpy(np.concatenate([t["indices"] for t in tg]))
+    wts = torch.from_numpy(np.concatenate([t["weights"] for t in tg]))
+    if int(idx.max()) >= body.num_vertices:
+        raise ValueError(f"{data_dir}: skinning targets index body vertex {int(idx.max())}, but body "
+                         f"{body.name} has {body.num_vertices}; preprocess with the same --body")
+    torch.manual_seed(cfg.seed)
+    model = GarmentSkinning(_skinning_config(body, cfg), with_pose_displacement=False)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    sched = _schedule(opt, cfg.steps)
+    tr = _Trainer(Path(run_dir), ids, cfg, {"model": model}, opt, sched, resume, f"blend {cfg.garment_class}", progress)
+    while not tr.done:
+        b = torch.from_numpy(tr.rng.integers(0, len(pts), cfg.batch_points))
+        kl = skinning_kl(model.weight_field.logits(pts[b]), idx[b], wts[b])
+        tr.update({"loss": kl})
+    tr.finish()
+    summary = {"stage": "blend", "garments": len(ids), "points": int(len(pts)), "steps": tr.step,
+               "seconds": round(tr.elapsed, 1), "final": tr.terms, "train_config": asdict(cfg), "command": command,
+               "data": str(data_dir), "body": body.name}
+    save_skinning(out, model, cfg.garment_class, extra={"training": {"blend": summary}})
+    (Path(run_dir) / "summary.json").write_text(json.dumps({**summary, "out": str(out)}, indent=1))
+    return {**summary, "out": str(out)}
+
+
+# ---------------------------------------------------------------------- deform
+@dataclass
+class _SeqData:
+    """One train sequence, ready for deform steps (tensors, canonical metres)."""
+
+    x: torch.Tensor            # (N, 3) template vertices
+    targets: torch.Tensor      # (T, N, 3) recorded vertices of the TRAIN frames
+    betas: torch.Tensor        # (T, 6)
+    pose: torch.Tensor         # (T, J, 3)
+    transl: torch.Tensor       # (T, 3)
+    skin_w: torch.Tensor       # (N + P, J) 𝒲(x) of template vertices then shell points
+    dx_beta: torch.Tensor      # (N + P, 3) Δx_β(x) for the sequence's β
+    shell: torch.Tensor        # (P, 3) off-surface points (M_clean and near-shell)
+    shell_closest: torch.Tensor  # (P,) index of the closest template vertex x_c
+    n_surface: int             # the first n_surface shell points lie on M_clean
+    pairs: torch.Tensor        # (Q, 2) shell indices (outer, inner) of L_order
+
+
+@torch.no_grad()
+def prepare_sequence(seq: dict, model, body, canonical_query, cfg: DeformTrainConfig, split_train: bool = True) -> _SeqData:
+    """Load one sequence and precompute its canonical-point quantities with the frozen w(x)."""
+    from scipy.spatial import cKDTree
+
+    from data.formats import load_sequence
+    from data.make import easy_split_frames
+    from dig_models.losses import order_pairs
+
+    sd = load_sequence(seq["path"])
+    fr = sd.frames
+    t = sd.num_frames
+    keep = slice(0, easy_split_frames(t).start) if split_train else slice(0, t)
+    betas = np.asarray(fr["betas"], np.float32)
+    if np.abs(betas - betas[0]).max() > 1e-6:
+        raise ValueError(f"{seq['path'] / 'frames.npz'}: betas vary across frames; deform training needs one "
+                         "body shape per sequence")
+    tg = load_skin_targets(seq)
+    shell = tg["points"][tg["n_template"]:]
+    x = np.asarray(sd.template_vertices, np.float32)
+    allp = torch.from_numpy(np.concatenate([x, shell]))
+    skin_w, dxb = [], []
+    bs = body.shape_displacement(torch.from_numpy(betas[:1]))[0]          # (V, 3)
+    for i in range(0, len(allp), 2048):
+        w = model.weight_field(allp[i:i + 2048])
+        skin_w.append(w @ body.skinning_weights)
+        dxb.append(w @ bs)
+    _, closest = cKDTree(x).query(shell)
+    ns = tg["n_surface"]
+    sdf = canonical_query.signed_distance(shell[:ns])
+    pairs = order_pairs(closest[:ns], sdf, max_pairs_per_vertex=2, min_gap=cfg.order_min_gap, seed=cfg.seed)
+    if keep.stop < 1:
+        raise ValueError(f"{seq['path']}: too few frames ({t}) to hold out TEST EASY and still train")
+    return _SeqData(x=torch.from_numpy(x), targets=torch.from_numpy(np.asarray(fr["garment_vertices"][keep], np.float32)),
+                    betas=torch.from_numpy(betas[keep]), pose=torch.from_numpy(np.asarray(fr["pose"][keep], np.float32)),
+                    transl=torch.from_numpy(np.asarray(fr["transl"][keep], np.float32)),
+                    skin_w=torch.cat(skin_w), dx_beta=torch.cat(dxb), shell=torch.from_numpy(shell),
+                    shell_closest=torch.from_numpy(closest.astype(np.int64)), n_surface=ns,
+                    pairs=torch.from_numpy(pairs))
+
+
+def deform_step_loss(model, body, posed_query, sd: _SeqData, frames: torch.Tensor, cfg: DeformTrainConfig,
+                     rng: np.random.Generator) -> dict[str, torch.Tensor]:
+    """The loss of Eq. 11 on some frames of one sequence."""
+    from dig_models.body.lbs import linear_blend_skinning
+    from dig_models.losses import deform_loss, interp_loss, order_loss
+
+    n = len(sd.x)
+    pick = lambda k, m: torch.from_numpy(rng.choice(m, size=min(k, m), replace=False))  # noqa: E731
+    iv = pick(cfg.surface_points, n)
+    io = pick(cfg.off_points, len(sd.shell))
+    ii = pick(cfg.interp_points, sd.n_surface)
+    pr = sd.pairs[pick(cfg.order_pairs, len(sd.pairs))] if len(sd.pairs) else sd.pairs
+    # canonical points in one MLP pass: template | off | their x_c | interp shell | pair outer | pair inner
+    groups = [iv, n + io, sd.shell_closest[io], n + ii, n + pr[:, 0], n + pr[:, 1]]
+    sizes = [len(g) for g in groups]
+    gi = torch.cat(groups)
+    xall = torch.cat([sd.x, sd.shell])[gi]
+    with torch.no_grad():
+        bo = body(sd.betas[frames], sd.pose[frames], sd.transl[frames])
+    pd = model.pose_displacement
+    dx = torch.einsum("nke,be->bnk", pd.blend_matrices(xall), pd.embed(sd.pose[frames]))      # (B, M, 3)
+    posed = linear_blend_skinning(xall[None] + sd.dx_beta[gi][None] + dx, sd.skin_w[gi], bo.transforms)
+    p_t, p_off, p_c, p_i, p_o, p_n = torch.split(posed, sizes, dim=1)
+    d_t, d_off, d_c, *_ = torch.split(dx, sizes, dim=1)
+    ld = deform_loss(p_t, sd.targets[frames][:, iv], d_off, d_c)
+    sdf_interp, sdf_o, sdf_n = [], [], []
+    for b in range(len(frames)):
+        posed_query.update(bo.vertices[b])
+        q = torch.cat([p_t[b], p_i[b], p_o[b], p_n[b]])
+        s = posed_query.signed_distance_torch(q)
+        s_t, s_i, s_o, s_n = torch.split(s, [sizes[0], sizes[3], sizes[4], sizes[5]])
+        sdf_interp.append(torch.cat([s_t, s_i])); sdf_o.append(s_o); sdf_n.append(s_n)
+    li = interp_loss(torch.stack(sdf_interp), cfg.epsilon_sdf)
+    lo = order_loss(torch.stack(sdf_o), torch.stack(sdf_n))
+    loss = cfg.lambda_deform * ld["loss"] + cfg.lambda_interp * li + cfg.lambda_order * lo
+    return {"loss": loss, "surface_mm": 1000 * ld["surface"].detach(), "consistency": ld["consistency"].detach(),
+            "interp": li.detach(), "order": lo.detach()}
+
+
+def train_deform(cfg: DeformTrainConfig, data_dir, run_dir, out, blend_path, body, resume: bool = False,
+                 progress: bool = True, command: str = "") -> dict:
+    """Train Δx_θ with w(x) from ``blend_path`` frozen; write the full skinning file to ``out``."""
+    from tqdm import tqdm
+
+    from data.mesh_queries import MeshQuery
+    from dig_models.garment_model import load_skinning, save_skinning
+    from dig_models.skinning import GarmentSkinning
+
+    _check_class(cfg.garment_class)
+    blend, blend_meta = load_skinning(blend_path)
+    if blend_meta.get("garment_class") != cfg.garment_class:
+        raise ValueError(f"{blend_path}: a {blend_meta.get('garment_class')!r} weight field, not {cfg.garment_class!r}")
+    bc = blend.config
+    bcfg = BlendTrainConfig(cfg.garment_class, bc.weight_width, bc.weight_depth, bc.weight_freqs)
+    seqs = train_sequences(data_dir, cfg.garment_class, need=("skin_targets.npz", "preprocess.json"))
+    ids = [s["id"] for s in seqs]
+    torch.manual_seed(cfg.seed)
+    model = GarmentSkinning(_skinning_config(body, bcfg, cfg), with_pose_displacement=True)
+    model.weight_field.load_state_dict(blend.weight_field.state_dict())
+    model.weight_field.requires_grad_(False)
+    with torch.no_grad():
+        canon = body(torch.zeros(1, body.num_betas))
+    canonical_query = MeshQuery(canon.canonical_vertices[0].numpy(), body.faces.numpy())
+    posed_query = MeshQuery(canon.canonical_vertices[0].numpy(), body.faces.numpy())
+    data = [prepare_sequence(s, model, body, canonical_query, cfg)
+            for s in tqdm(seqs, desc="prepare", unit="seq", disable=not progress, leave=False)]
+    opt = torch.optim.Adam(model.pose_displacement.parameters(), lr=cfg.lr)
+    sched = _schedule(opt, cfg.steps)
+    tr = _Trainer(Path(run_dir), ids, cfg, {"pose_displacement": model.pose_displacement}, opt, sched, resume,
+                  f"deform {cfg.garment_class}", progress)
+    while not tr.done:
+        sd = data[int(tr.rng.integers(len(data)))]
+        frames = torch.from_numpy(tr.rng.choice(len(sd.targets), size=min(cfg.frames_per_step, len(sd.targets)),
+                                                replace=False))
+        tr.update(deform_step_loss(model, body, posed_query, sd, frames, cfg, tr.rng))
+    tr.finish()
+    summary = {"stage": "deform", "garments": len(ids), "train_frames": int(sum(len(d.targets) for d in data)),
+               "steps": tr.step, "seconds": round(tr.elapsed, 1), "final": tr.terms, "train_config": asdict(cfg),
+               "command": command, "data": str(data_dir), "blend": str(blend_path), "body": body.name}
+    training = {**blend_meta.get("training", {}), "deform": summary}
+    save_skinning(out, model, cfg.garment_class, extra={"training": training})
+    (Path(run_dir) / "summary.json").write_text(json.dumps({**summary, "out": str(out)}, indent=1))
+    return {**summary, "out": str(out)}
+
+
+# ---------------------------------------------------------------------- CLI
+def register_train(tsub) -> None:
+    """``dig train blend`` and ``dig train deform``."""
+    for name, helptext in (("blend", "skinning weight field w(x) of one class (KL to w̄, paper Eq. 9)"),
+                           ("deform", "pose displacement Δx_θ of one class (L_deform + L_interp + L_order)")):
+        p = tsub.add_parser(name, help=helptext)
+        p.add_argument("--garment", required=True, choices=("upper", "lower"))
+        p.add_argument("--data", default=str(DEFAULT_DATA), help=f"preprocessed dataset (default {DEFAULT_DATA})")
+        p.add_argument("--out", default=None, help="weights file (default: see below)")
+        p.add_argument("--run-dir", default=None, help=f"checkpoints and logs (default runs/{name}_CLASS)")
+        p.add_argument("--steps", type=int, default=2000)
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--body", default="anny", help="body model spec of the dataset (default anny)")
+        p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the CPU is shared)")
+        p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
+        if name == "blend":
+            p.add_argument("--width", type=int, default=BlendTrainConfig.weight_width, help="w(x) hidden width")
+            p.set_defaults(func=run_train_blend)
+        else:
+            p.add_argument("--blend", default=None, help="w(x) file from `dig train blend` "
+                                                         "(default runs/blend_CLASS/CLASS_skinning.safetensors)")
+            p.add_argument("--width", type=int, default=DeformTrainConfig.pose_width, help="Δx_θ hidden width")
+            p.add_argument("--lambda-order", type=float, default=DeformTrainConfig.lambda_order,
+                           help="weight of L_order (0 for the ablation; default 0.01)")
+            p.add_argument("--lambda-interp", type=float, default=DeformTrainConfig.lambda_interp)
+            p.set_defaults(func=run_train_deform)
+
+
+def _cmd(args, name: str, extra: list[str]) -> str:
+    return " ".join(["dig", "train", name, "--garment", args.garment, "--steps", str(args.steps), "--seed",
+                     str(args.seed), "--width", str(args.width), "--data", str(args.data), *extra])
+
+
+def run_train_blend(args) -> int:
+    from dig_models.body import load_body_model
+
+    torch.set_num_threads(max(1, args.threads))
+    run_dir = Path(args.run_dir or f"runs/blend_{args.garment}")
+    out = Path(args.out) if args.out else run_dir / f"{args.garment}_skinning.safetensors"
+    cfg = BlendTrainConfig(args.garment, weight_width=args.width, steps=args.steps, seed=args.seed)
+    s = train_blend(cfg, args.data, run_dir, out, load_body_model(args.body), resume=args.resume,
+                    command=_cmd(args, "blend", []))
+    print(f"{out}: w(x) of {s['garments']} {args.garment} garments ({s['points']} target points), {s['steps']} steps "
+          f"in {s['seconds']:.0f} s, final KL {s['final']['loss']:.4f}")
+    return 0
+
+
+def run_train_deform(args) -> int:
+    from dig_models.body import load_body_model
+    from dig_models.garment_model import SHIPPED_DIR
+
+    torch.set_num_threads(max(1, args.threads))
+    ablation = args.lambda_order != DeformTrainConfig.lambda_order or args.lambda_interp != DeformTrainConfig.lambda_interp
+    run_dir = Path(args.run_dir or f"runs/deform_{args.garment}" + ("_ablation" if ablation else ""))
+    out = Path(args.out) if args.out else (run_dir if ablation else SHIPPED_DIR) / f"{args.garment}_skinning.safetensors"
+    blend = Path(args.blend or f"runs/blend_{args.garment}/{args.garment}_skinning.safetensors")
+    cfg = DeformTrainConfig(args.garment, pose_width=args.width, steps=args.steps, seed=args.seed,
+                            lambda_order=args.lambda_order, lambda_interp=args.lambda_interp)
+    cmd = _cmd(args, "deform", ["--blend", str(blend), "--lambda-order", str(args.lambda_order),
+                                "--lambda-interp", str(args.lambda_interp)])
+    s = train_deform(cfg, args.data, run_dir, out, blend, load_body_model(args.body), resume=args.resume, command=cmd)
+    f = s["final"]
+    print(f"{out}: Δx_θ on {s['train_frames']} frames of {s['garments']} {args.garment} garments, {s['steps']} steps "
+          f"in {s['seconds']:.0f} s; final L1 {f['surface_mm']:.1f} mm, interp {f['interp']:.2e}, order {f['order']:.2e}")
+    return 0
