@@ -120,8 +120,9 @@ def train_sequences(data_dir: str | Path, garment_class: str, split: str = "trai
         if info["class"] == garment_class and info["split"] == split:
             out.append(info)
     if not out:
-        raise FileNotFoundError(f"{data_dir}: no finished {split} sequences of class {garment_class!r} "
-                                f"with {', '.join(need)} (run `dig data make` and `dig preprocess`)")
+        with_files = f" with {', '.join(need)}" if need else ""
+        raise FileNotFoundError(f"{data_dir}: no finished {split} sequences of class {garment_class!r}{with_files} "
+                                "(run `dig data make` and `dig preprocess`)")
     return out
 
 

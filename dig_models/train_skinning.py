@@ -156,7 +156,7 @@ class _Trainer:
         terms["loss"].backward()
         self.opt.step(); self.sched.step()
         self.step += 1
-        self.terms = {k: float(v) for k, v in terms.items()}
+        self.terms = {k: float(v.detach()) for k, v in terms.items()}
         if self.step % 25 == 0 or self.done:
             self.history.append({"step": self.step, **self.terms})
             self.bar.set_postfix({k: f"{v:.4g}" for k, v in self.terms.items()})
@@ -260,12 +260,10 @@ def prepare_sequence(seq: dict, model, body, canonical_query, cfg: DeformTrainCo
     shell = tg["points"][tg["n_template"]:]
     x = np.asarray(sd.template_vertices, np.float32)
     allp = torch.from_numpy(np.concatenate([x, shell]))
-    skin_w, dxb = [], []
+    # the same cached inputs as fitting and evaluation use (top-k w(x) for Δx_β, exact 𝒲(x))
+    inp = model.prepare(body, allp)
     bs = body.shape_displacement(torch.from_numpy(betas[:1]))[0]          # (V, 3)
-    for i in range(0, len(allp), 2048):
-        w = model.weight_field(allp[i:i + 2048])
-        skin_w.append(w @ body.skinning_weights)
-        dxb.append(w @ bs)
+    dxb = (bs[inp.top_index] * inp.top_weight[..., None]).sum(1)
     _, closest = cKDTree(x).query(shell)
     ns = tg["n_surface"]
     sdf = canonical_query.signed_distance(shell[:ns])
@@ -275,7 +273,7 @@ def prepare_sequence(seq: dict, model, body, canonical_query, cfg: DeformTrainCo
     return _SeqData(x=torch.from_numpy(x), targets=torch.from_numpy(np.asarray(fr["garment_vertices"][keep], np.float32)),
                     betas=torch.from_numpy(betas[keep]), pose=torch.from_numpy(np.asarray(fr["pose"][keep], np.float32)),
                     transl=torch.from_numpy(np.asarray(fr["transl"][keep], np.float32)),
-                    skin_w=torch.cat(skin_w), dx_beta=torch.cat(dxb), shell=torch.from_numpy(shell),
+                    skin_w=inp.skin_weights, dx_beta=dxb, shell=torch.from_numpy(shell),
                     shell_closest=torch.from_numpy(closest.astype(np.int64)), n_surface=ns,
                     pairs=torch.from_numpy(pairs))
 

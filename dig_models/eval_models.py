@@ -1,0 +1,339 @@
+"""``dig eval models``: the paper's tables for the garment models, on our data.
+
+Every number comes from :mod:`dig_models.metrics` (one code for ours and the baseline).
+Units: CD ×10⁻⁴ m², ED mm, NC %, IR % of garment area inside the body.
+
+Tables (per garment class, each only when its weights exist):
+
+* **recon** (paper Table 1): f_Θ meshed by marching cubes at each *train* garment's own
+  latent (no test-time latent optimisation), against that garment's M_clean shell; IR
+  against the canonical mean body. Rows: w/o proc & w/o L_grad, w/o L_grad, full.
+* **deform** / **deform-unseen** (Tables 2–3): the ground-truth template draped by M_G (ours)
+  and by closest-body-vertex skinning (SMPLicit-style baseline: the vertex's 𝒲 and shape
+  displacement, no Δx_θ), against the recorded frames: ED, NC, IR against the posed body.
+  TEST EASY = the last 10 % of the frames of each train sequence; TEST HARD = the
+  ``test_hard`` sequences (unseen garments and motions).
+* **deform-sdf** (Table 4): meshes reconstructed by f_Θ (``no-proc`` and ``full`` SDFs, train
+  codes) draped on TEST EASY frames by both methods: CD / NC to the recorded garment, IR.
+* **order** (supplementary Table): ours vs the model trained without L_order, TEST EASY.
+
+Weights: the shipped (or ``--weights``) ``{class}_sdf`` / ``{class}_skinning`` files, ablation
+files from the run folders of ``dig train`` (``runs/sdf_CLASS_VARIANT``, ``runs/deform_CLASS_ablation``).
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+SDF_ROWS = (("w/o proc, w/o L_grad", "no-proc-no-grad"), ("w/o L_grad", "no-grad"), ("full", "full"))
+NC_SAMPLES = 10_000  # samples per surface for CD / NC here (metrics default 30k): 3× faster, ±0.1 % NC
+
+
+def _mean(rows: list[dict]) -> dict:
+    if not rows:
+        return {}
+    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+
+
+def _sdf_file(garment_class: str, variant: str, weights: Path, runs: Path) -> Path:
+    return weights / f"{garment_class}_sdf.safetensors" if variant == "full" else \
+        runs / f"sdf_{garment_class}_{variant}" / f"{garment_class}_sdf.safetensors"
+
+
+def _reconstruct(sdf, z, garment_class: str, resolution: int):
+    from dig_models.garment_space import denormalize
+    from dig_models.meshing import MeshingConfig, extract_mesh
+
+    coarse = 33 if (resolution - 1) % 32 == 0 else 17
+    with torch.no_grad():
+        m = extract_mesh(lambda p: sdf(p, z), MeshingConfig(resolution=resolution, coarse=coarse))
+    return denormalize(m.vertices.double(), garment_class).float().numpy(), m.faces.numpy()
+
+
+def _shell(seq_path: Path, garment_class: str):
+    import trimesh
+
+    from dig_models.garment_space import denormalize
+
+    path = seq_path / "mesh_clean.ply"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: not found (run `dig preprocess`)")
+    m = trimesh.load(path, process=False)
+    return denormalize(np.asarray(m.vertices, np.float64), garment_class), np.asarray(m.faces)
+
+
+def recon_table(garment_class: str, data_dir: Path, weights: Path, runs: Path, body, resolution: int,
+                max_garments: int, progress: bool) -> dict:
+    """{row: {'CD', 'NC', 'IR', 'garments'}} of the reconstruction table."""
+    from tqdm import tqdm
+
+    from data.mesh_queries import MeshQuery, interpenetration_ratio
+    from dig_models.garment_model import load_sdf
+    from dig_models.metrics import chamfer_distance, normal_consistency
+
+    with torch.no_grad():
+        canon = body().canonical_vertices[0].numpy()
+    bq = MeshQuery(canon, body.faces.numpy())
+    out = {}
+    for row, variant in SDF_ROWS:
+        path = _sdf_file(garment_class, variant, weights, runs)
+        if not path.is_file():
+            continue
+        sdf, latents, meta = load_sdf(path)
+        ids = meta["garment_ids"][:max_garments] if max_garments else meta["garment_ids"]
+        rows = []
+        for i, gid in enumerate(tqdm(ids, desc=f"recon {garment_class} {variant}", disable=not progress, leave=False)):
+            seq = data_dir / gid
+            if not seq.is_dir():
+                continue
+            v, f = _reconstruct(sdf, latents[i], garment_class, resolution)
+            if len(f) == 0:
+                rows.append({"CD": float("nan"), "NC": 0.0, "IR": float("nan")})
+                continue
+            gv, gf = _shell(seq, garment_class)
+            rows.append({"CD": 1e4 * chamfer_distance(v, f, gv, gf, NC_SAMPLES),
+                         "NC": normal_consistency(v, f, gv, gf, NC_SAMPLES),
+                         "IR": interpenetration_ratio(v, f, bq)})
+        if rows:
+            out[row] = {**_mean(rows), "garments": len(rows), "file": str(path)}
+    return out
+
+
+def _frames(seq: dict, split: str, max_frames: int):
+    from data.formats import load_sequence
+    from data.make import easy_split_frames
+
+    sd = load_sequence(seq["path"])
+    sl = easy_split_frames(sd.num_frames) if split == "easy" else slice(0, sd.num_frames)
+    idx = np.arange(sd.num_frames)[sl]
+    if max_frames and len(idx) > max_frames:  # evenly spread over the split
+        idx = idx[np.linspace(0, len(idx) - 1, max_frames).round().astype(int)]
+    fr = {k: torch.from_numpy(np.asarray(sd.frames[k][idx], np.float32)) for k in ("garment_vertices", "betas", "pose", "transl")}
+    return sd, fr
+
+
+def _drape(method, body, points: torch.Tensor, fr: dict, b: int):
+    """(V, 3) canonical points → (V, 3) on frame b, and the posed body (Vb, 3)."""
+    from dig_models.skinning import closest_vertex_skinning
+
+    betas, pose, transl = fr["betas"][b:b + 1], fr["pose"][b:b + 1], fr["transl"][b:b + 1]
+    with torch.no_grad():
+        bo = body(betas, pose, transl)
+        if method == "baseline":
+            posed = closest_vertex_skinning(body, points, betas, bo)[0]
+        else:
+            model, inputs = method
+            posed = model(body, inputs, betas, pose, body_out=bo)[0]
+    return posed.numpy(), bo.vertices[0].numpy()
+
+
+def deform_table(garment_class: str, seqs: list[dict], split: str, methods: dict, body, max_frames: int,
+                 progress: bool) -> dict:
+    """{method: {'ED', 'NC', 'IR', 'frames'}}: ground-truth templates draped on the split's frames."""
+    from tqdm import tqdm
+
+    from data.mesh_queries import MeshQuery, interpenetration_ratio
+    from dig_models.metrics import euclidean_distance, normal_consistency
+
+    rows = {m: [] for m in methods}
+    bq = None
+    for seq in tqdm(seqs, desc=f"deform {garment_class} {split}", disable=not progress, leave=False):
+        sd, fr = _frames(seq, split, max_frames)
+        x = torch.from_numpy(np.asarray(sd.template_vertices, np.float32))
+        faces = np.asarray(sd.template_faces)
+        prepared = {}
+        for name, m in methods.items():
+            with torch.no_grad():
+                prepared[name] = m if m == "baseline" else (m, m.prepare(body, x))
+        for b in range(len(fr["betas"])):
+            gt = fr["garment_vertices"][b].numpy()
+            for name, m in prepared.items():
+                posed, bv = _drape(m, body, x, fr, b)
+                if bq is None:
+                    bq = MeshQuery(bv, body.faces.numpy())
+                else:
+                    bq.update(bv)
+                rows[name].append({"ED": euclidean_distance(posed, gt),
+                                   "NC": normal_consistency(posed, faces, gt, faces, NC_SAMPLES),
+                                   "IR": interpenetration_ratio(posed, faces, bq)})
+        del prepared
+    return {m: {**_mean(r), "frames": len(r)} for m, r in rows.items() if r}
+
+
+def deform_sdf_table(garment_class: str, data_dir: Path, weights: Path, runs: Path, skinning, body,
+                     resolution: int, max_garments: int, max_frames: int, progress: bool) -> dict:
+    """{'SMPLicit-style w/o proc', ..., 'ours w/ proc'}: SDF-reconstructed meshes draped on TEST EASY."""
+    from tqdm import tqdm
+
+    from data.mesh_queries import MeshQuery, interpenetration_ratio
+    from dig_models.garment_model import load_sdf
+    from dig_models.metrics import chamfer_distance, normal_consistency
+    from dig_models.train_sdf import read_sequence_info
+
+    out = {}
+    bq = None
+    for tag, variant in (("w/o proc", "no-proc"), ("w/ proc", "full")):
+        path = _sdf_file(garment_class, variant, weights, runs)
+        if not path.is_file():
+            continue
+        sdf, latents, meta = load_sdf(path)
+        ids = [g for g in meta["garment_ids"] if (data_dir / g / "DONE").is_file()]
+        ids = ids[:max_garments] if max_garments else ids
+        rows = {"baseline": [], "ours": []}
+        for gid in tqdm(ids, desc=f"deform-sdf {garment_class} {variant}", disable=not progress, leave=False):
+            v, f = _reconstruct(sdf, latents[meta["garment_ids"].index(gid)], garment_class, resolution)
+            if len(f) == 0:
+                continue
+            sd, fr = _frames(read_sequence_info(data_dir / gid), "easy", max_frames)
+            x = torch.from_numpy(v)
+            with torch.no_grad():
+                methods = {"baseline": "baseline", "ours": (skinning, skinning.prepare(body, x))}
+            for b in range(len(fr["betas"])):
+                gt = fr["garment_vertices"][b].numpy()
+                for name, m in methods.items():
+                    posed, bv = _drape(m, body, x, fr, b)
+                    if bq is None:
+                        bq = MeshQuery(bv, body.faces.numpy())
+                    else:
+                        bq.update(bv)
+                    rows[name].append({"CD": 1e4 * chamfer_distance(posed, f, gt, sd.template_faces, NC_SAMPLES),
+                                       "NC": normal_consistency(posed, f, gt, sd.template_faces, NC_SAMPLES),
+                                       "IR": interpenetration_ratio(posed, f, bq)})
+            del methods
+        for name, label in (("baseline", "SMPLicit-style"), ("ours", "ours")):
+            if rows[name]:
+                out[f"{label} {tag}"] = {**_mean(rows[name]), "frames": len(rows[name])}
+    return out
+
+
+# ---------------------------------------------------------------------- report
+def _fmt(v) -> str:
+    return f"{v:.2f}" if isinstance(v, float) else str(v)
+
+
+def markdown(results: dict) -> str:
+    """The tables as markdown."""
+    titles = {"recon": "Reconstruction (train garments, own codes; CD ×1e-4 m², NC %, IR %)",
+              "deform_easy": "Deformation of ground-truth garments, TEST EASY (ED mm, NC %, IR %)",
+              "deform_hard": "Deformation of ground-truth garments, TEST HARD (ED mm, NC %, IR %)",
+              "deform_sdf": "Deformation of SDF-reconstructed garments, TEST EASY (CD ×1e-4 m², NC %, IR %)",
+              "order": "L_order ablation, TEST EASY (ED mm, NC %, IR %)"}
+    lines = []
+    for cls, tables in results["classes"].items():
+        for key, title in titles.items():
+            t = tables.get(key)
+            lines.append(f"### {cls}: {title}\n")
+            if not t:
+                lines.append(f"_not available: {tables.get(key + '_missing', 'no weights or data')}_\n")
+                continue
+            cols = [c for c in next(iter(t.values())) if c not in ("file",)]
+            lines.append("| method | " + " | ".join(cols) + " |")
+            lines.append("|---" * (len(cols) + 1) + "|")
+            for row, vals in t.items():
+                lines.append(f"| {row} | " + " | ".join(_fmt(vals[c]) for c in cols) + " |")
+            lines.append("")
+    return "\n".join(lines)
+
+
+def evaluate(data_dir: Path, weights: Path, runs: Path, classes: list[str], body, resolution: int = 129,
+             max_garments: int = 0, max_frames: int = 0, progress: bool = True) -> dict:
+    """Every table for every class; missing weights or splits are noted, not fatal."""
+    from dig_models.garment_model import load_skinning
+    from dig_models.train_sdf import train_sequences
+
+    t0 = time.time()
+    res = {"data": str(data_dir), "weights": str(weights), "resolution": resolution, "classes": {}}
+    for cls in classes:
+        tab: dict = {}
+        tab["recon"] = recon_table(cls, data_dir, weights, runs, body, resolution, max_garments, progress)
+        sk_path = weights / f"{cls}_skinning.safetensors"
+        if not sk_path.is_file():
+            for k in ("deform_easy", "deform_hard", "deform_sdf", "order"):
+                tab[k + "_missing"] = f"{sk_path} not found"
+            res["classes"][cls] = tab
+            continue
+        ours, _ = load_skinning(sk_path)
+        try:
+            easy = train_sequences(data_dir, cls, "train", need=())
+        except FileNotFoundError as e:
+            easy, tab["deform_easy_missing"] = [], str(e)
+        easy = easy[:max_garments] if max_garments else easy
+        try:
+            hard = train_sequences(data_dir, cls, "test_hard", need=())
+        except FileNotFoundError as e:
+            hard, tab["deform_hard_missing"] = [], str(e)
+        methods = {"SMPLicit-style (closest vertex)": "baseline", "ours": ours}
+        if easy:
+            tab["deform_easy"] = deform_table(cls, easy, "easy", methods, body, max_frames, progress)
+        if hard:
+            tab["deform_hard"] = deform_table(cls, hard, "hard", methods, body, max_frames, progress)
+        tab["deform_sdf"] = deform_sdf_table(cls, data_dir, weights, runs, ours, body, resolution, max_garments,
+                                             max_frames, progress)
+        abl = runs / f"deform_{cls}_ablation" / f"{cls}_skinning.safetensors"
+        if abl.is_file() and easy:
+            no_order, meta = load_skinning(abl)
+            lo = meta.get("training", {}).get("deform", {}).get("train_config", {}).get("lambda_order")
+            tab["order"] = deform_table(cls, easy, "easy", {f"w/o L_order (λ={lo})": no_order, "w/ L_order": ours},
+                                        body, max_frames, progress)
+        else:
+            tab["order_missing"] = f"{abl} not found (train with `dig train deform --garment {cls} --lambda-order 0`)"
+        res["classes"][cls] = tab
+    res["seconds"] = round(time.time() - t0, 1)
+    return res
+
+
+def _write(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def register(sub) -> None:
+    """Add ``dig eval models`` to the CLI."""
+    p = sub.add_parser("eval", help="evaluate trained models (the paper's tables)")
+    esub = p.add_subparsers(dest="evaluation", metavar="WHAT")
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+    m = esub.add_parser("models", help="garment reconstruction / deformation tables (markdown + JSON)")
+    m.add_argument("--data", default="datasets/dig_default", help="preprocessed dataset (default datasets/dig_default)")
+    m.add_argument("--weights", default=None, help="folder of {class}_sdf/_skinning files (default: shipped)")
+    m.add_argument("--runs", default="runs", help="run folders of the ablation models (default runs)")
+    m.add_argument("--out", default=None, help="write eval_models.md and eval_models.json here")
+    m.add_argument("--garment", default="upper,lower", help="classes, comma-separated (default upper,lower)")
+    m.add_argument("--resolution", type=int, default=129, help="marching-cubes grid (default 129)")
+    m.add_argument("--max-garments", type=int, default=0, help="at most this many garments per table (0 = all)")
+    m.add_argument("--max-frames", type=int, default=0, help="at most this many frames per sequence (0 = all)")
+    m.add_argument("--body", default="anny", help="body model spec (default anny)")
+    m.set_defaults(func=run_eval_models)
+
+
+def run_eval_models(args) -> int:
+    from dig_models.body import load_body_model
+    from dig_models.garment_model import weights_dir
+
+    torch.set_num_threads(1)
+    classes = [c for c in args.garment.split(",") if c]
+    for c in classes:
+        if c not in ("upper", "lower"):
+            raise ValueError(f"--garment: unknown class {c!r}; expected upper and/or lower")
+    if args.resolution < 17 or (args.resolution - 1) % 16:
+        raise ValueError(f"--resolution must be 16k + 1 (e.g. 129, 257), got {args.resolution}")
+    data = Path(args.data)
+    if not data.is_dir():
+        raise FileNotFoundError(f"{data}: dataset folder not found")
+    res = evaluate(data, weights_dir(args.weights), Path(args.runs), classes, load_body_model(args.body),
+                   args.resolution, args.max_garments, args.max_frames)
+    md = markdown(res)
+    print(md)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        _write(out / "eval_models.json", json.dumps(res, indent=1))
+        _write(out / "eval_models.md", md)
+        print(f"wrote {out / 'eval_models.md'} and {out / 'eval_models.json'}", file=sys.stderr)
+    return 0
