@@ -193,6 +193,14 @@ class Fitter:
         self.keypoints = keypoints
         self.optimise_focal = optimise_focal
         self.renderer = MaskRenderer(camera, num_classes=3, spp=config.spp, device=device)
+        # coarse-to-fine: the global and body stages render at half resolution (4× fewer
+        # pixels; the silhouette gradients there are about placing limbs, not details)
+        h, w = target.shape[:2]
+        lw, lh = max(16, w // 2), max(16, h // 2)
+        self.coarse_camera = camera.resized(lw, lh)
+        self.coarse_renderer = MaskRenderer(self.coarse_camera, num_classes=3, spp=config.spp, device=device)
+        self.coarse_target = torch.nn.functional.interpolate(target.permute(2, 0, 1)[None], size=(lh, lw),
+                                                             mode="area")[0].permute(1, 2, 0).contiguous()
         self.params = initial_body(body, target, camera, init, keypoints)
         self.garments = {g: GarmentState(m, m.mean_latent.clone()) for g, m in garments.items()}
         self.meshing = MeshingConfig(config.mc_resolution, 17 if (config.mc_resolution - 1) % 16 == 0 else config.mc_resolution)
@@ -253,7 +261,7 @@ class Fitter:
         self.timing["body"] += time.perf_counter() - t
         meshes = [MeshInput(self._to_camera(out.vertices[0]), self.body.faces, LABEL_OF["body"])]
         posed = {}
-        if stage == "garments":
+        if stage in ("garments", "final"):
             for name, g in self.garments.items():
                 if g.vertices is None:
                     continue
@@ -263,18 +271,20 @@ class Fitter:
                 posed[name] = v
                 meshes.append(MeshInput(self._to_camera(v), g.faces, LABEL_OF[name]))
         t = time.perf_counter()
-        masks = self.renderer.render(meshes, seed=self.config.seed * 100003 + it)
+        renderer = self.renderer if stage == "garments" or stage == "final" else self.coarse_renderer
+        masks = renderer.render(meshes, seed=self.config.seed * 100003 + it)
         self.timing["render"] += time.perf_counter() - t
         return out, posed, masks
 
     def loss(self, stage: str, out, masks) -> tuple[torch.Tensor, dict[str, float]]:
         c, p = self.config, self.params
         terms = {}
+        target = self.target if stage == "garments" else self.coarse_target
         if stage == "garments" or not self.garments:
-            terms["iou"] = soft_iou_loss(masks, self.target, self._class_weights)
+            terms["iou"] = soft_iou_loss(masks, target, self._class_weights)
         # before the garments are fitted, the body alone explains the whole person silhouette
         person_pred = 1.0 - torch.prod(1.0 - masks, dim=-1, keepdim=True)
-        person_tgt = self.target.amax(-1, keepdim=True)
+        person_tgt = target.amax(-1, keepdim=True)
         terms["silhouette"] = c.w_silhouette * soft_iou_loss(person_pred, person_tgt)
         if self._kp_index is not None and c.w_keypoints > 0:
             j = self._to_camera(out.joints[0, self._kp_index])
@@ -344,11 +354,10 @@ class Fitter:
     @torch.no_grad()
     def _result(self) -> FitResult:
         p = self.params
-        stage = "garments" if self.garments else "body"
         if self.garments:
             for g in self.garments.values():
                 self._extract(g)
-        out, posed, _ = self.render_all(stage, 10 ** 6)
+        out, posed, _ = self.render_all("final", 10 ** 6)
         masks = self.renderer.render_target(
             [MeshInput(self._to_camera(out.vertices[0]), self.body.faces, 0)]
             + [MeshInput(self._to_camera(v), self.garments[k].faces, LABEL_OF[k]) for k, v in posed.items()], spp=32)
