@@ -222,9 +222,13 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
     wm = body_mesh.mesh  # the warp mesh the collision pipeline reads
     t0 = time.perf_counter()
     for k in range(len(all_b)):
-        wm.points.assign(body_verts[k])
-        wm.refit()
+        prev_body = body_verts[k - 1] if k > 0 else rest
         for sub in range(cfg.substeps):
+            # the collider moves a little every substep: a limb that jumped a whole frame's motion
+            # (several cm) at once would pass through the cloth before any contact is detected
+            a = (sub + 1) / cfg.substeps
+            wm.points.assign((1 - a) * prev_body + a * body_verts[k])
+            wm.refit()
             if len(pin_idx):
                 a = (sub + 1) / cfg.substeps
                 prev = pin_path[k - 1] if k > 0 else tv[pin_idx]

@@ -368,16 +368,23 @@ def make_garment(params: GarmentParams, cfg: GeneratorConfig = GeneratorConfig()
     return v, f
 
 
-def belt_vertices(vertices: np.ndarray, params: GarmentParams, height: float = 0.02) -> np.ndarray:
-    """(N,) bool: the waist band of a lower garment (its top ``height`` metres), held to the body.
+def belt_vertices(vertices: np.ndarray, faces: np.ndarray, params: GarmentParams, height: float = 0.02) -> np.ndarray:
+    """(N,) bool: the band of a garment that the drape moves with the body instead of simulating.
 
-    Trousers stay up because an elastic or a belt grips the waist; the drape moves these vertices
-    with the body (skinned) instead of simulating them. Upper garments hang from the shoulders: none.
+    Lower garments: the waist band (top ``height`` metres) — trousers stay up because an elastic or
+    a belt grips the waist. Upper garments: the collar (within ``height`` of the neck opening, the
+    boundary loop highest up) — without it a loose top slides off the shoulders once the arms move,
+    because the mesh-collider contact cannot hold a garment that a limb crosses quickly.
     """
     v = np.asarray(vertices)
-    if params.garment_class != "lower":
-        return np.zeros(len(v), dtype=bool)
-    return v[:, 1] > v[:, 1].max() - height
+    if params.garment_class == "lower":
+        return v[:, 1] > v[:, 1].max() - height
+    from scipy.spatial import cKDTree
+
+    loops = boundary_loops(faces)
+    neck = max(loops, key=lambda lp: v[lp, 1].mean())
+    d = cKDTree(v[neck]).query(v)[0]
+    return d < height
 
 
 def generate_set(n: int, seed: int, families: tuple[str, ...] = UPPER_FAMILIES + LOWER_FAMILIES) -> list[GarmentParams]:

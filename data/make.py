@@ -49,7 +49,7 @@ class MakeConfig:
     n_hard_upper: int = 2
     n_hard_lower: int = 2
     frames: int = 44
-    settle_frames: int = 12
+    settle_frames: int = 16
     seed: int = 0
     motion: str = "cmu"
     keyposes: int = 3
@@ -146,7 +146,7 @@ def _make_one(entry: dict, cfg: MakeConfig, body, corpora, drape_cfg: DrapeConfi
     if bar is not None:
         bar.reset(total=total)
     res = drape_sequence(v, f, body, betas, poses, drape_cfg, progress=(lambda k: bar.update(1)) if bar else None,
-                         pinned=belt_vertices(v, params))
+                         pinned=belt_vertices(v, f, params))
     frames = {"garment_vertices": res.garment_vertices, "betas": res.betas, "pose": res.pose,
               "transl": res.transl, "frame_index": res.frame_index}
     inside = res.inside_fraction

@@ -64,9 +64,12 @@ def test_tiny_drape_keeps_stretch_and_ends_outside(body):
 def test_belt_vertices_follow_the_body(body):
     params = G.sample_params("shorts", 2)
     v, f = G.make_garment(params)
-    pin = G.belt_vertices(v, params)
+    pin = G.belt_vertices(v, f, params)
     assert 20 < pin.sum() < 0.2 * len(v)
-    assert not G.belt_vertices(v, dataclasses.replace(params, family="tshirt")).any()
+    assert v[pin, 1].min() > v[:, 1].max() - 0.021  # the waist band
+    tv, tf = G.make_garment(G.sample_params("tshirt", 2))
+    collar = G.belt_vertices(tv, tf, G.sample_params("tshirt", 2))
+    assert 20 < collar.sum() < 0.2 * len(tv) and tv[collar, 1].mean() > G.canonical_body().joints["Spine1"][1]
     poses = torch.zeros(2, body.num_joints, 3)
     poses[:, 0, 1] = torch.tensor([0.2, 0.4])  # turn the whole body about y: the belt turns with it
     cfg = dataclasses.replace(D.DrapeConfig(), settle_frames=2)
