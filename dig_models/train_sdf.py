@@ -177,8 +177,13 @@ def _batch(samples: list[dict], gids: np.ndarray, cfg: SdfTrainConfig, rng: np.r
 
 # ---------------------------------------------------------------------- training
 def train_sdf(cfg: SdfTrainConfig, data_dir: str | Path, run_dir: str | Path, out: str | Path,
-              resume: bool = False, progress: bool = True, command: str = "") -> dict:
+              resume: bool = False, progress: bool = True, command: str = "", stop_at: int | None = None,
+              time_limit: float | None = None) -> dict:
     """Train f_Θ and the latents; write ``out`` with :func:`dig_models.garment_model.save_sdf`.
+
+    ``stop_at`` (a step) or ``time_limit`` (seconds of this call) end the call early, as an
+    interruption would: checkpoint written, weights exported with ``complete: false``;
+    ``resume=True`` with the same config continues exactly where it stopped.
 
     Returns:
         summary dict: garments, steps, seconds, final loss terms, out path.
@@ -225,7 +230,9 @@ def train_sdf(cfg: SdfTrainConfig, data_dir: str | Path, run_dir: str | Path, ou
                disable=not progress)
     run_dir.mkdir(parents=True, exist_ok=True)
     terms = {}
-    while step < cfg.steps:
+    t_call = time.time()
+    while step < cfg.steps and (stop_at is None or step < stop_at) and \
+            (time_limit is None or time.time() - t_call < time_limit):
         gids = rng.choice(len(ids), size=cfg.garments_per_batch, replace=len(ids) < cfg.garments_per_batch)
         xv, sv, xs, ns = _batch(samples, gids, cfg, rng)
         res = sdf_loss(model, latents[torch.from_numpy(gids)], xv, sv, xs, ns, lambda_grad=lambda_grad,
@@ -234,8 +241,8 @@ def train_sdf(cfg: SdfTrainConfig, data_dir: str | Path, run_dir: str | Path, ou
         res["loss"].backward()
         opt.step(); sched.step()
         step += 1
-        terms = {k: float(v) for k, v in res.items()}
-        if step % 25 == 0 or step == cfg.steps:
+        terms = {k: float(v.detach()) for k, v in res.items()}
+        if step % 25 == 0 or step == cfg.steps or step == 1:
             history.append({"step": step, **terms})
             bar.set_postfix(loss=f"{terms['loss']:.4f}", sdf=f"{terms['sdf']:.4f}", nrm=f"{terms['normal']:.3f}",
                             eik=f"{terms['eikonal']:.3f}")
@@ -246,7 +253,7 @@ def train_sdf(cfg: SdfTrainConfig, data_dir: str | Path, run_dir: str | Path, ou
     bar.close()
     elapsed = time.time() - t0
     save_ck()
-    summary = {"variant": cfg.variant, "garments": len(ids), "steps": step, "seconds": round(elapsed, 1),
+    summary = {"variant": cfg.variant, "garments": len(ids), "steps": step, "complete": step >= cfg.steps, "seconds": round(elapsed, 1),
                "final": terms, "train_config": asdict(cfg), "command": command, "data": str(data_dir)}
     save_sdf(out, model, latents.detach(), cfg.garment_class, ids, extra={"training": summary})
     (run_dir / "summary.json").write_text(json.dumps({**summary, "out": str(out)}, indent=1))
@@ -268,6 +275,8 @@ def register_train(tsub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the CPU is shared)")
     p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
+    p.add_argument("--time-limit", type=float, default=None,
+                   help="stop after this many seconds (checkpoint + weights written; --resume continues)")
     p.set_defaults(func=run_train_sdf)
 
 
@@ -282,7 +291,7 @@ def run_train_sdf(args) -> int:
                                            else run_dir / f"{args.garment}_sdf.safetensors")
     cmd = " ".join(["dig", "train", "sdf", "--garment", args.garment, "--variant", args.variant, "--width",
                     str(args.width), "--steps", str(args.steps), "--seed", str(args.seed), "--data", str(args.data)])
-    s = train_sdf(cfg, args.data, run_dir, out, resume=args.resume, command=cmd)
+    s = train_sdf(cfg, args.data, run_dir, out, resume=args.resume, command=cmd, time_limit=args.time_limit)
     print(f"{out}: SDF of {s['garments']} {args.garment} garments, {s['steps']} steps in {s['seconds']:.0f} s, "
           f"final loss {s['final'].get('loss', float('nan')):.4f}")
     return 0

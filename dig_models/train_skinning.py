@@ -119,8 +119,10 @@ class _Trainer:
     """Step counting, tqdm, timed atomic checkpoints and resume shared by both trainers."""
 
     def __init__(self, run_dir: Path, ids: list[str], cfg, modules: dict, opt, sched, resume: bool, desc: str,
-                 progress: bool):
+                 progress: bool, stop_at: int | None = None, time_limit: float | None = None):
         from tqdm import tqdm
+
+        self.stop_at, self.time_limit, self.t_call = stop_at, time_limit, time.time()
 
         self.run_dir, self.ids, self.cfg, self.modules, self.opt, self.sched = run_dir, ids, cfg, modules, opt, sched
         self.ck_path = run_dir / "checkpoint.pt"
@@ -141,8 +143,14 @@ class _Trainer:
         self.terms: dict[str, float] = {}
 
     @property
-    def done(self) -> bool:
+    def complete(self) -> bool:
         return self.step >= self.cfg.steps
+
+    @property
+    def done(self) -> bool:
+        """Complete, or stopped early by ``stop_at`` / ``time_limit`` (as an interruption)."""
+        return self.complete or (self.stop_at is not None and self.step >= self.stop_at) or \
+            (self.time_limit is not None and time.time() - self.t_call > self.time_limit)
 
     def save(self) -> None:
         atomic_torch_save({"modules": {k: m.state_dict() for k, m in self.modules.items()},
@@ -157,7 +165,7 @@ class _Trainer:
         self.opt.step(); self.sched.step()
         self.step += 1
         self.terms = {k: float(v.detach()) for k, v in terms.items()}
-        if self.step % 25 == 0 or self.done:
+        if self.step % 25 == 0 or self.done or self.step == 1:
             self.history.append({"step": self.step, **self.terms})
             self.bar.set_postfix({k: f"{v:.4g}" for k, v in self.terms.items()})
         self.bar.update(1)
@@ -187,7 +195,7 @@ def _skinning_config(body, blend: BlendTrainConfig, deform: DeformTrainConfig | 
 
 # ---------------------------------------------------------------------- blend
 def train_blend(cfg: BlendTrainConfig, data_dir, run_dir, out, body, resume: bool = False, progress: bool = True,
-                command: str = "") -> dict:
+                command: str = "", stop_at: int | None = None, time_limit: float | None = None) -> dict:
     """Train w(x) with KL to w̄(x); write a skinning file without Δx_θ to ``out``."""
     from dig_models.garment_model import save_skinning
     from dig_models.losses import skinning_kl
@@ -207,13 +215,14 @@ def train_blend(cfg: BlendTrainConfig, data_dir, run_dir, out, body, resume: boo
     model = GarmentSkinning(_skinning_config(body, cfg), with_pose_displacement=False)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = _schedule(opt, cfg.steps)
-    tr = _Trainer(Path(run_dir), ids, cfg, {"model": model}, opt, sched, resume, f"blend {cfg.garment_class}", progress)
+    tr = _Trainer(Path(run_dir), ids, cfg, {"model": model}, opt, sched, resume, f"blend {cfg.garment_class}", progress,
+                  stop_at, time_limit)
     while not tr.done:
         b = torch.from_numpy(tr.rng.integers(0, len(pts), cfg.batch_points))
         kl = skinning_kl(model.weight_field.logits(pts[b]), idx[b], wts[b])
         tr.update({"loss": kl})
     tr.finish()
-    summary = {"stage": "blend", "garments": len(ids), "points": int(len(pts)), "steps": tr.step,
+    summary = {"stage": "blend", "garments": len(ids), "points": int(len(pts)), "steps": tr.step, "complete": tr.complete,
                "seconds": round(tr.elapsed, 1), "final": tr.terms, "train_config": asdict(cfg), "command": command,
                "data": str(data_dir), "body": body.name}
     save_skinning(out, model, cfg.garment_class, extra={"training": {"blend": summary}})
@@ -318,7 +327,8 @@ def deform_step_loss(model, body, posed_query, sd: _SeqData, frames: torch.Tenso
 
 
 def train_deform(cfg: DeformTrainConfig, data_dir, run_dir, out, blend_path, body, resume: bool = False,
-                 progress: bool = True, command: str = "") -> dict:
+                 progress: bool = True, command: str = "", stop_at: int | None = None,
+                 time_limit: float | None = None) -> dict:
     """Train Δx_θ with w(x) from ``blend_path`` frozen; write the full skinning file to ``out``."""
     from tqdm import tqdm
 
@@ -347,7 +357,7 @@ def train_deform(cfg: DeformTrainConfig, data_dir, run_dir, out, blend_path, bod
     opt = torch.optim.Adam(model.pose_displacement.parameters(), lr=cfg.lr)
     sched = _schedule(opt, cfg.steps)
     tr = _Trainer(Path(run_dir), ids, cfg, {"pose_displacement": model.pose_displacement}, opt, sched, resume,
-                  f"deform {cfg.garment_class}", progress)
+                  f"deform {cfg.garment_class}", progress, stop_at, time_limit)
     while not tr.done:
         sd = data[int(tr.rng.integers(len(data)))]
         frames = torch.from_numpy(tr.rng.choice(len(sd.targets), size=min(cfg.frames_per_step, len(sd.targets)),
@@ -355,7 +365,7 @@ def train_deform(cfg: DeformTrainConfig, data_dir, run_dir, out, blend_path, bod
         tr.update(deform_step_loss(model, body, posed_query, sd, frames, cfg, tr.rng))
     tr.finish()
     summary = {"stage": "deform", "garments": len(ids), "train_frames": int(sum(len(d.targets) for d in data)),
-               "steps": tr.step, "seconds": round(tr.elapsed, 1), "final": tr.terms, "train_config": asdict(cfg),
+               "steps": tr.step, "complete": tr.complete, "seconds": round(tr.elapsed, 1), "final": tr.terms, "train_config": asdict(cfg),
                "command": command, "data": str(data_dir), "blend": str(blend_path), "body": body.name}
     training = {**blend_meta.get("training", {}), "deform": summary}
     save_skinning(out, model, cfg.garment_class, extra={"training": training})
@@ -378,6 +388,8 @@ def register_train(tsub) -> None:
         p.add_argument("--body", default="anny", help="body model spec of the dataset (default anny)")
         p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the CPU is shared)")
         p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
+        p.add_argument("--time-limit", type=float, default=None,
+                       help="stop after this many seconds (checkpoint + weights written; --resume continues)")
         if name == "blend":
             p.add_argument("--width", type=int, default=BlendTrainConfig.weight_width, help="w(x) hidden width")
             p.set_defaults(func=run_train_blend)
@@ -404,7 +416,7 @@ def run_train_blend(args) -> int:
     out = Path(args.out) if args.out else run_dir / f"{args.garment}_skinning.safetensors"
     cfg = BlendTrainConfig(args.garment, weight_width=args.width, steps=args.steps, seed=args.seed)
     s = train_blend(cfg, args.data, run_dir, out, load_body_model(args.body), resume=args.resume,
-                    command=_cmd(args, "blend", []))
+                    command=_cmd(args, "blend", []), time_limit=args.time_limit)
     print(f"{out}: w(x) of {s['garments']} {args.garment} garments ({s['points']} target points), {s['steps']} steps "
           f"in {s['seconds']:.0f} s, final KL {s['final']['loss']:.4f}")
     return 0
@@ -423,7 +435,8 @@ def run_train_deform(args) -> int:
                             lambda_order=args.lambda_order, lambda_interp=args.lambda_interp)
     cmd = _cmd(args, "deform", ["--blend", str(blend), "--lambda-order", str(args.lambda_order),
                                 "--lambda-interp", str(args.lambda_interp)])
-    s = train_deform(cfg, args.data, run_dir, out, blend, load_body_model(args.body), resume=args.resume, command=cmd)
+    s = train_deform(cfg, args.data, run_dir, out, blend, load_body_model(args.body), resume=args.resume, command=cmd,
+                     time_limit=args.time_limit)
     f = s["final"]
     print(f"{out}: Δx_θ on {s['train_frames']} frames of {s['garments']} {args.garment} garments, {s['steps']} steps "
           f"in {s['seconds']:.0f} s; final L1 {f['surface_mm']:.1f} mm, interp {f['interp']:.2e}, order {f['order']:.2e}")
