@@ -65,7 +65,7 @@ class MakeConfig:
 
 CONFIGS: dict[str, MakeConfig] = {
     "default": MakeConfig(),
-    "tiny": MakeConfig(n_upper=1, n_lower=1, n_hard_upper=0, n_hard_lower=0, frames=5, settle_frames=8,
+    "tiny": MakeConfig(n_upper=1, n_lower=1, n_hard_upper=0, n_hard_lower=0, frames=5, settle_frames=5,
                        motion="procedural"),
 }
 
