@@ -66,6 +66,8 @@ class FitConfig:
         mc_resolution: marching-cubes grid of the garments. (Default: 129)
         reextract_every: iterations between garment re-extractions. (Default: 5)
         top_k: sparse w(x) entries kept per garment vertex. (Default: 32)
+        optimise_body: False keeps the initial body fixed and fits the garments only
+            (all iterations go to the garment stage). (Default: True)
         seed: render-noise seed. (Default: 0)
     """
 
@@ -86,12 +88,15 @@ class FitConfig:
     mc_resolution: int = 129
     reextract_every: int = 5
     top_k: int = 32
+    optimise_body: bool = True
     seed: int = 0
 
     def stage_iters(self, with_garments: bool = True) -> list[int]:
         """Iterations of each stage; without garments the last stage's share goes to ``body``."""
         fr = list(self.stage_fractions)
-        if not with_garments:
+        if not self.optimise_body:
+            fr = [0.0, 0.0, 1.0]
+        elif not with_garments:
             fr = [fr[0], fr[1] + fr[2], 0.0]
         n = [int(round(self.iters * f)) for f in fr]
         last = 2 if with_garments else 1
@@ -304,6 +309,8 @@ class Fitter:
 
     def _optimizer(self, stage: str) -> torch.optim.Optimizer:
         c, p = self.config, self.params
+        if not c.optimise_body:
+            return torch.optim.Adam([{"params": [g.z for g in self.garments.values()], "lr": c.lr_latent}])
         groups = [{"params": [p.transl], "lr": c.lr_transl}]
         rot_root = p.pose  # the whole pose tensor; joints other than the root are masked below in `global`
         groups.append({"params": [rot_root], "lr": c.lr_pose})
@@ -337,7 +344,7 @@ class Fitter:
                 t = time.perf_counter()
                 total.backward()
                 self.timing["backward"] += time.perf_counter() - t
-                if stage == "global":
+                if stage == "global" and self.params.pose.grad is not None:
                     self.params.pose.grad[:, 1:] = 0.0  # only the global orientation moves
                 for prm in [self.params.pose, self.params.betas, self.params.transl]:
                     if prm.grad is not None:

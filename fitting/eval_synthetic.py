@@ -1,0 +1,193 @@
+"""`dig eval-synthetic`: fit rendered held-out garments and compare with the ground truth.
+
+Held-out (TEST HARD) draped frames are rendered to CIHP label maps + cameras + keypoints
+(:mod:`fitting.synthetic`) and fitted three ways — the analogue of the paper's synthetic table:
+
+* ``ours``: body and garment jointly, from a perturbed body initialisation;
+* ``ours_gt_body``: garment only, the ground-truth body fixed;
+* ``baseline``: garment only on the ground-truth body with closest-body-vertex skinning
+  (SMPLicit-style, no learned skinning, no Δx_θ).
+
+Per fit: CD (×10⁻⁴ m²) and NC (%) of the posed garment against the simulated one, IR (%) of
+the garment inside the fitted body, body MVE (mm) and the per-class IoU. Items are resumable:
+each item's results are written atomically and skipped on a rerun.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+VARIANTS = ("ours", "ours_gt_body", "baseline")
+
+
+def _atomic_json(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+
+
+def pick_frames(data_dir: Path, n: int, seed: int) -> list[tuple[str, int]]:
+    """``n`` (sequence id, frame) pairs from the test_hard split, spread over sequences and frames."""
+    from data.formats.index import load_index
+
+    seqs = [s for s in load_index(data_dir / "index.json") if s.get("split") == "test_hard"
+            and (data_dir / s["id"] / "DONE").exists()]
+    if not seqs:
+        raise ValueError(f"{data_dir}: no finished test_hard sequences (run `dig data make` first)")
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        s = seqs[i % len(seqs)]
+        out.append((s["id"], int(rng.integers(0, max(1, s["num_frames"])))))
+    return out
+
+
+def perturbed_init(truth: dict, seed: int) -> dict:
+    """The ground-truth body with noise: pose 0.15 rad per body joint, β ±0.5, t (5, 5, 15) cm."""
+    rng = np.random.default_rng(seed)
+    pose = truth["pose"][0].copy()
+    pose[1:] += rng.normal(scale=0.15, size=pose[1:].shape)
+    pose[0] += rng.normal(scale=0.1, size=3)
+    betas = truth["betas"][0] + rng.normal(scale=0.5, size=truth["betas"][0].shape)
+    transl = truth["transl"][0] + rng.normal(size=3) * np.array([0.05, 0.05, 0.15])
+    return {"betas": betas.tolist(), "pose": pose.tolist(), "transl": transl.tolist()}
+
+
+def evaluate_fit(out_dir: Path, truth: dict, garment: str, body) -> dict:
+    """Metrics of one fit folder against the truth."""
+    from data.formats.mesh import load_obj
+    from dig_models.metrics import chamfer_distance, interpenetration_ratio, mean_vertex_error, normal_consistency
+
+    report = json.loads((out_dir / "report.json").read_text())
+    bv, _ = load_obj(out_dir / "body.obj")
+    res = {"iou": report["iou"], "seconds": report["seconds"].get("total_s"),
+           "mve_mm": mean_vertex_error(bv, truth["body_vertices"])}
+    gt_v, gt_f = truth[f"{garment}_vertices"], truth[f"{garment}_faces"]
+    if (out_dir / f"{garment}.obj").exists():
+        gv, gf = load_obj(out_dir / f"{garment}.obj")
+        res["cd_1e4"] = 1e4 * chamfer_distance(gv, gf, gt_v, gt_f, count=20000)
+        res["nc"] = normal_consistency(gv, gf, gt_v, gt_f, count=20000)
+        res["ir"] = interpenetration_ratio(gv, gf, bv, body.faces.numpy())
+    return res
+
+
+def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resolution: int) -> dict:
+    from tqdm import tqdm
+
+    from data.formats.sequence import load_sequence
+    from dig_models.body import load_body_model
+    from fitting.camera import Camera
+    from fitting.fit import FitConfig
+    from fitting.fit_command import read_inputs, run_fit
+    from fitting.synthetic import render_frame, save_frame
+
+    data_dir, out_dir = Path(data), Path(out)
+    if not (data_dir / "index.json").is_file():
+        raise FileNotFoundError(f"{data_dir}: no dataset here (index.json missing); run `dig data make`")
+    body = load_body_model("anny")
+    cfg = FitConfig(seed=seed, resolution=resolution)
+    if iters:
+        cfg = replace(cfg, iters=iters)
+    camera = Camera(2.0 * resolution, 2.0 * resolution, resolution / 2, resolution / 2, resolution, resolution)
+    items = pick_frames(data_dir, n, seed)
+    results = []
+    for k, (seq_id, frame) in enumerate(tqdm(items, desc="eval-synthetic", unit="item")):
+        item = out_dir / "items" / f"{k:03d}_{seq_id}_f{frame:03d}"
+        done = item / "results.json"
+        if done.exists():
+            results.append(json.loads(done.read_text()))
+            continue
+        seq = load_sequence(data_dir / seq_id)
+        garment = seq.garment["class"]
+        f = seq.frames
+        sl = slice(frame, frame + 1)
+        fr = render_frame(body, torch.as_tensor(f["betas"][sl]), torch.as_tensor(f["pose"][sl]),
+                          torch.as_tensor(f["transl"][sl]), {garment: (f["garment_vertices"][frame], seq.template_faces)},
+                          camera, distance=2.8)
+        save_frame(fr, item)
+        truth = dict(np.load(item / "truth.npz"))
+        _atomic_json(item / "init_perturbed.json", perturbed_init(truth, seed + k))
+        _atomic_json(item / "init_truth.json", {"betas": truth["betas"][0].tolist(), "pose": truth["pose"][0].tolist(),
+                                                "transl": truth["transl"][0].tolist()})
+        rec = {"item": item.name, "sequence": seq_id, "frame": frame, "garment": garment}
+        for variant in VARIANTS:
+            init = "init_perturbed.json" if variant == "ours" else "init_truth.json"
+            inputs = read_inputs(str(item / "seg.png"), "cihp", camera=str(item / "camera.json"),
+                                 keypoints=str(item / "keypoints.json") if variant == "ours" else None,
+                                 body_init=str(item / init), garments=garment)
+            vcfg = cfg if variant == "ours" else replace(cfg, optimise_body=False)
+            fit_dir = item / f"fit_{variant}"
+            run_fit(inputs, str(fit_dir), vcfg, skinning="closest" if variant == "baseline" else "learned",
+                    show_progress=False)
+            rec[variant] = evaluate_fit(fit_dir, truth, garment, body)
+        from dig_models.metrics import mean_vertex_error
+
+        init = json.loads((item / "init_perturbed.json").read_text())
+        with torch.no_grad():
+            v0 = body(torch.tensor([init["betas"]]), torch.tensor([init["pose"]]), torch.tensor([init["transl"]])).vertices[0]
+        rec["init_mve_mm"] = mean_vertex_error(v0, truth["body_vertices"])
+        _atomic_json(done, rec)
+        results.append(rec)
+    summary = summarise(results)
+    _atomic_json(out_dir / "results.json", {"items": results, "summary": summary})
+    (out_dir / "table.md").write_text(table_markdown(summary, len(results)))
+    return summary
+
+
+def summarise(results: list[dict]) -> dict:
+    """Mean of each metric per variant and garment class."""
+    out: dict = {}
+    for variant in VARIANTS:
+        for garment in ("upper", "lower"):
+            rows = [r[variant] for r in results if r["garment"] == garment and variant in r]
+            if not rows:
+                continue
+            d = {}
+            for key in ("cd_1e4", "nc", "ir", "mve_mm", "seconds"):
+                vals = [r[key] for r in rows if r.get(key) is not None]
+                if vals:
+                    d[key] = float(np.mean(vals))
+            ious = [np.mean(list(r["iou"].values())) for r in rows if r.get("iou")]
+            d["mean_iou"] = float(np.mean(ious)) if ious else None
+            d["n"] = len(rows)
+            out[f"{variant}/{garment}"] = d
+    inits = [r["init_mve_mm"] for r in results if "init_mve_mm" in r]
+    out["init_mve_mm"] = float(np.mean(inits)) if inits else None
+    return out
+
+
+def table_markdown(summary: dict, n: int) -> str:
+    lines = [f"# dig eval-synthetic ({n} items)", "",
+             "| method / garment | CD (×10⁻⁴) | NC (%) | IR (%) | body MVE (mm) | mean IoU | s / fit | n |",
+             "|---|---|---|---|---|---|---|---|"]
+    fmt = lambda v, p=2: "–" if v is None else f"{v:.{p}f}"  # noqa: E731
+    for key, d in summary.items():
+        if not isinstance(d, dict):
+            continue
+        lines.append(f"| {key} | {fmt(d.get('cd_1e4'))} | {fmt(d.get('nc'), 1)} | {fmt(d.get('ir'))} | "
+                     f"{fmt(d.get('mve_mm'), 1)} | {fmt(d.get('mean_iou'), 3)} | {fmt(d.get('seconds'), 1)} | {d['n']} |")
+    lines += ["", f"Initial (perturbed) body MVE: {fmt(summary.get('init_mve_mm'), 1)} mm.", ""]
+    return "\n".join(lines)
+
+
+def _cmd(args) -> int:
+    summary = run_eval(args.n, args.out, args.data, args.iters, args.seed, args.resolution)
+    print(table_markdown(summary, args.n))
+    return 0
+
+
+def register(sub) -> None:
+    """Add ``dig eval-synthetic`` to the CLI."""
+    p = sub.add_parser("eval-synthetic", help="fit rendered held-out garments; CD/NC/IR/MVE vs a baseline")
+    p.add_argument("--n", type=int, default=20, help="number of rendered frames")
+    p.add_argument("--out", required=True, help="output folder (resumable)")
+    p.add_argument("--data", default="datasets/dig_default", help="dataset made by `dig data make`")
+    p.add_argument("--iters", type=int, help="iterations per fit (default: FitConfig.iters)")
+    p.add_argument("--resolution", type=int, default=256, help="rendered label-map size")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_cmd)

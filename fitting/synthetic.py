@@ -1,0 +1,126 @@
+"""Synthetic fitting inputs from draped data: CIHP label maps, cameras, OpenPose keypoints.
+
+A frame of a draped sequence (body β, θ, t and the garment's simulated vertices) is placed
+in front of a camera (a half turn about x turns the body's y-up frame into the camera's
+y-down one, facing the camera) and rendered with the high-spp path of the mask renderer.
+Body faces get the CIHP label of their body part (from the dominant skinning joint);
+upper garments are ``upper-clothes`` (5), lower ones ``pants`` (9).
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import roma
+import torch
+
+from dig_models.body import BodyModel, BodyOutput
+from fitting.camera import Camera
+from fitting.inputs import BODY25_TO_CMU
+from fitting.render import MaskRenderer, MeshInput
+
+CIHP_UPPER, CIHP_PANTS = 5, 9
+# CIHP label of the body part each cmu_mb joint drives (the person's own left/right)
+CIHP_PART_OF_JOINT = {
+    "Head": 13, "Neck1": 13, "Neck": 10,
+    "LeftArm": 14, "LeftForeArm": 14, "LeftHand": 14, "LThumb": 14, "LeftFingerBase": 14, "LeftHandFinger1": 14,
+    "RightArm": 15, "RightForeArm": 15, "RightHand": 15, "RThumb": 15, "RightFingerBase": 15, "RightHandFinger1": 15,
+    "LeftUpLeg": 16, "LeftLeg": 16, "RightUpLeg": 17, "RightLeg": 17,
+    "LeftFoot": 18, "LeftToeBase": 18, "RightFoot": 19, "RightToeBase": 19,
+}
+TORSO_SKIN = 10
+CAMERA_FLIP = (math.pi, 0.0, 0.0)  # rotvec: body y-up frame → camera y-down, facing the camera
+
+
+@dataclass
+class SyntheticFrame:
+    """A rendered frame: label map (H, W) CIHP ids, its camera, keypoints, and the ground truth
+    in the camera frame (body vertices, garment vertices and faces, body parameters)."""
+
+    labels: np.ndarray
+    camera: Camera
+    keypoints: dict
+    body_vertices: torch.Tensor
+    garments: dict[str, tuple[torch.Tensor, torch.Tensor]]
+    betas: torch.Tensor
+    pose: torch.Tensor
+    transl: torch.Tensor
+
+
+def to_camera_frame(pose: torch.Tensor, transl: torch.Tensor, distance: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Body parameters placing the body ``distance`` metres in front of the camera, and the
+    rigid map (R, t) applied to world points: p_cam = R p + t."""
+    r = roma.rotvec_to_rotmat(torch.tensor(CAMERA_FLIP, dtype=pose.dtype))
+    t = torch.tensor([0.0, 0.0, distance], dtype=pose.dtype)
+    new_pose = pose.clone()
+    new_pose[:, 0] = roma.rotmat_to_rotvec(r @ roma.rotvec_to_rotmat(pose[:, 0]))
+    return new_pose, transl @ r.T + t, r, t
+
+
+def body_part_labels(body: BodyModel) -> torch.Tensor:
+    """(F,) CIHP label of each body face, from its vertices' dominant joints."""
+    dominant = body.skinning_weights.argmax(1)
+    table = torch.full((body.num_joints,), TORSO_SKIN, dtype=torch.int64)
+    for j, name in enumerate(body.joint_names):
+        table[j] = CIHP_PART_OF_JOINT.get(name, TORSO_SKIN)
+    lab = table[dominant][body.faces]           # (F, 3)
+    return torch.mode(lab, dim=1).values
+
+
+def render_label_map(renderer: MaskRenderer, body: BodyModel, body_vertices: torch.Tensor,
+                     garments: dict[str, tuple[torch.Tensor, torch.Tensor]], spp: int = 64) -> np.ndarray:
+    """(H, W) uint8 CIHP label map of a body and its garments (camera frame)."""
+    parts = body_part_labels(body)
+    meshes = [MeshInput(body_vertices, body.faces[parts == p], int(p)) for p in torch.unique(parts)]
+    for name, (v, f) in garments.items():
+        meshes.append(MeshInput(v, f, CIHP_UPPER if name == "upper" else CIHP_PANTS))
+    img = renderer.render_target(meshes, spp=spp)      # (H, W, 20)
+    cover = img.sum(-1)
+    lab = img.argmax(-1).to(torch.uint8)
+    lab[cover < 0.5] = 0
+    return lab.numpy()
+
+
+def openpose_json(out: BodyOutput, body: BodyModel, camera: Camera, confidence: float = 0.9) -> dict:
+    """BODY_25 keypoints of the body's joints (those DIG maps; the rest are zero)."""
+    kp = np.zeros((25, 3))
+    uv = camera.project(out.joints[0]).detach().numpy()
+    for i, name in BODY25_TO_CMU.items():
+        kp[i, :2] = uv[body.joint_index(name)]
+        kp[i, 2] = confidence
+    return {"version": 1.3, "people": [{"person_id": [-1], "pose_keypoints_2d": kp.ravel().round(3).tolist()}]}
+
+
+def render_frame(body: BodyModel, betas: torch.Tensor, pose: torch.Tensor, transl: torch.Tensor,
+                 garments_world: dict[str, tuple[np.ndarray, np.ndarray]], camera: Camera,
+                 distance: float = 2.6, spp: int = 64) -> SyntheticFrame:
+    """Render one draped frame (world = the body model's frame) as fitting input."""
+    pose_c, transl_c, r, t = to_camera_frame(pose.float(), transl.float(), distance)
+    with torch.no_grad():
+        out = body(betas.float(), pose_c, transl_c)
+    garments = {k: (torch.as_tensor(v, dtype=torch.float32) @ r.T + t, torch.as_tensor(f, dtype=torch.int64))
+                for k, (v, f) in garments_world.items()}
+    renderer = MaskRenderer(camera, num_classes=20, spp=4)
+    labels = render_label_map(renderer, body, out.vertices[0], garments, spp)
+    return SyntheticFrame(labels, camera, openpose_json(out, body, camera), out.vertices[0], garments,
+                          betas.float(), pose_c, transl_c)
+
+
+def save_frame(frame: SyntheticFrame, folder: str | Path) -> None:
+    """Write ``seg.png`` (CIHP ids), ``camera.json``, ``keypoints.json`` and ``truth.npz``."""
+    from PIL import Image
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(frame.labels).save(folder / "seg.png")
+    (folder / "camera.json").write_text(json.dumps(frame.camera.to_dict(), indent=2))
+    (folder / "keypoints.json").write_text(json.dumps(frame.keypoints))
+    truth = {"body_vertices": frame.body_vertices.numpy(), "betas": frame.betas.numpy(),
+             "pose": frame.pose.numpy(), "transl": frame.transl.numpy()}
+    for k, (v, f) in frame.garments.items():
+        truth[f"{k}_vertices"] = v.numpy()
+        truth[f"{k}_faces"] = f.numpy()
+    np.savez_compressed(folder / "truth.npz", **truth)
