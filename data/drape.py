@@ -175,10 +175,12 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
         if len(pin_idx):
             from scipy.spatial import cKDTree
 
-            near = cKDTree(rest).query(np.asarray(template_vertices)[pin_idx])[1]
+            # weights and shape displacement averaged over the 16 closest body vertices: the single
+            # closest one can jump between parts (jaw vs collar bone) from one garment vertex to the next
+            near = torch.as_tensor(cKDTree(rest).query(np.asarray(template_vertices)[pin_idx], k=16)[1])
             x = torch.as_tensor(np.asarray(template_vertices)[pin_idx], dtype=torch.float32)
-            disp = body.shape_displacement(all_b)[:, near]  # (K, P, 3)
-            w = body.skinning_weights[near]
+            disp = body.shape_displacement(all_b)[:, near].mean(2)  # (K, P, 3)
+            w = body.skinning_weights[near].mean(1)
             pin_path = torch.stack([body.skin((x + disp[k])[None], bo.transforms[k:k + 1], w)[0]
                                     for k in range(len(all_b))]).numpy().astype(np.float32)
     faces_b = body.faces.numpy().astype(np.int32)
@@ -215,6 +217,8 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
     from data.garments import edge_lengths
 
     edges, rest_len = edge_lengths(rv, tf)
+    free = ~(pin[edges[:, 0]] & pin[edges[:, 1]])  # kinematic edges are not the solver's
+    edges, rest_len = edges[free], rest_len[free]
     query = MeshQuery(rest, faces_b)
     kept, kept_idx, inside_frac, deep_frac = [], [], [], []
     dropped = {"blowup": 0, "inside": 0}
