@@ -48,6 +48,7 @@ from fitting.render import MaskRenderer, MeshInput, iou_per_class, soft_iou_loss
 logger = logging.getLogger(__name__)
 
 STAGES = ("global", "body", "garments")
+REUSE_DISTANCE = 0.01  # metres: skinning inputs are reused within this distance (see _skinning_inputs)
 LABEL_OF = {"body": 0, "upper": 1, "lower": 2}  # render channels
 
 
@@ -128,6 +129,8 @@ class GarmentState:
     normals_n: torch.Tensor | None = None  # (V, 3) ∇f in normalised space
     inputs: DrapeInputs | None = None
     extractions: int = 0
+    cache: DrapeInputs | None = None      # skinning inputs of every point evaluated so far
+    evaluated_points: int = 0             # points the skinning MLPs ran on
 
 
 @dataclass
@@ -235,13 +238,46 @@ class Fitter:
         xn = normalize(mesh.vertices, g.model.garment_class)
         _, grad = g.model.sdf.value_and_normal(xn, g.z.detach())
         with torch.no_grad():
-            if g.model.skinning is not None:
-                g.inputs = g.model.skinning.prepare(self.body, mesh.vertices, top_k=self.config.top_k)
-            else:
-                g.inputs = closest_vertex_inputs(self.body, mesh.vertices)
+            g.inputs = self._skinning_inputs(g, mesh.vertices)
         self.timing["skinning_mlps"] += time.perf_counter() - t
         g.vertices, g.faces, g.normals_n = mesh.vertices, mesh.faces, grad.detach()
         g.extractions += 1
+
+    def _skinning_inputs(self, g: GarmentState, points: torch.Tensor) -> DrapeInputs:
+        """Skinning inputs at new marching-cubes vertices, reusing earlier evaluations.
+
+        w(x) and M(x) are smooth and the surface moves little between re-extractions, so a
+        vertex within ``REUSE_DISTANCE`` of a point already evaluated takes that point's
+        values; only the others go through the MLPs (the 13,718-way softmax is the costliest
+        step of an extraction).
+        """
+        from scipy.spatial import cKDTree
+
+        if g.model.skinning is None:
+            return closest_vertex_inputs(self.body, points)
+        sk = g.model.skinning
+        if g.cache is None:
+            g.cache = sk.prepare(self.body, points, top_k=self.config.top_k)
+            g.evaluated_points += points.shape[0]
+            return g.cache
+        dist, idx = cKDTree(g.cache.points[0].numpy()).query(points.numpy())
+        new = torch.from_numpy(dist > REUSE_DISTANCE)
+        if new.any():
+            fresh = sk.prepare(self.body, points[new], top_k=self.config.top_k)
+            g.evaluated_points += int(new.sum())
+            base = g.cache.points.shape[1]
+            c = g.cache
+            g.cache = DrapeInputs(
+                torch.cat([c.points, fresh.points], 1), torch.cat([c.skin_weights, fresh.skin_weights]),
+                torch.cat([c.top_index, fresh.top_index]), torch.cat([c.top_weight, fresh.top_weight]),
+                None if c.blend is None else torch.cat([c.blend, fresh.blend], 1))
+            idx = torch.from_numpy(idx)
+            idx[new] = base + torch.arange(int(new.sum()))
+        else:
+            idx = torch.from_numpy(idx)
+        c = g.cache
+        return DrapeInputs(points[None], c.skin_weights[idx], c.top_index[idx], c.top_weight[idx],
+                           None if c.blend is None else c.blend[:, idx])
 
     def _garment_points(self, g: GarmentState, with_latent_grad: bool) -> torch.Tensor:
         """(1, V, 3) canonical vertices; with ∂x/∂z when the latent is optimised."""
@@ -350,7 +386,7 @@ class Fitter:
                     if prm.grad is not None:
                         torch.nan_to_num_(prm.grad, nan=0.0, posinf=0.0, neginf=0.0)
                 opt.step()
-                terms.update(stage=STAGES.index(stage), iteration=it_global, total=float(total))
+                terms.update(stage=STAGES.index(stage), iteration=it_global, total=float(total.detach()))
                 self.history.append(terms)
                 if self.progress is not None:
                     self.progress(stage, i, n, terms)

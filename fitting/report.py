@@ -113,6 +113,7 @@ def write_outputs(out_dir: str | Path, result: FitResult, body_model_name: str, 
                 write_obj(tmp / f"{name}.obj", result.garment_vertices[name], g.faces)
                 write_obj(tmp / f"{name}_canonical.obj", g.vertices, g.faces)
             garments[name] = {"z": g.z.detach().tolist(), "extractions": g.extractions,
+                              "skinning_points_evaluated": g.evaluated_points,
                               "vertices": int(g.vertices.shape[0]) if g.vertices is not None else 0}
         b = result.body
         params = {

@@ -1,0 +1,137 @@
+"""Image fitting end to end: a tiny fit writes every output and lowers the loss; a known
+global pose is recovered from its own render; bad inputs give one line and no output."""
+import json
+import math
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import roma
+import torch
+from PIL import Image
+
+from dig_models.garment_model import save_sdf, save_skinning
+from dig_models.sdf import GarmentSDF, GarmentSDFConfig
+from dig_models.skinning import GarmentSkinning, SkinningConfig
+from fitting.camera import Camera
+from fitting.fit import FitConfig, Fitter
+from fitting.render import MaskRenderer, MeshInput
+
+ROOT = Path(__file__).resolve().parent.parent
+CAM = Camera(160.0, 160.0, 32.0, 32.0, 64, 64)
+
+
+def body_render(body, pose, transl, camera=CAM):
+    with torch.no_grad():
+        v = body(None, pose, transl).vertices[0]
+    m = MaskRenderer(camera, 3, 4).render_target([MeshInput(v, body.faces, 0)], spp=32)
+    return m
+
+
+@pytest.fixture(scope="module")
+def tiny_weights(tmp_path_factory, anny_body):
+    """Untrained but real models (the SDF starts as a sphere in the upper-garment cube)."""
+    d = tmp_path_factory.mktemp("weights")
+    torch.manual_seed(0)
+    sdf = GarmentSDF(GarmentSDFConfig(width=32, geometric_init_radius=0.45))
+    save_sdf(d / "upper_sdf.safetensors", sdf, 0.01 * torch.randn(3, 12), "upper", ["a", "b", "c"])
+    sk = GarmentSkinning(SkinningConfig(anny_body.num_vertices, anny_body.num_joints - 1, weight_width=16,
+                                        weight_depth=1, pose_width=16, pose_depth=1))
+    save_skinning(d / "upper_skinning.safetensors", sk, "upper")
+    return d
+
+
+def upright(transl=(0.0, 0.1, 3.0), yaw=0.0):
+    pose = torch.zeros(1, 31, 3)
+    r = roma.rotvec_to_rotmat(torch.tensor([math.pi, 0, 0])) @ roma.rotvec_to_rotmat(torch.tensor([0, yaw, 0.0]))
+    pose[0, 0] = roma.rotmat_to_rotvec(r)
+    return pose, torch.tensor([list(transl)])
+
+
+def test_recovers_global_translation_and_rotation(anny_body):
+    pose, transl = upright((0.05, 0.1, 3.0), yaw=0.0)
+    target = body_render(anny_body, pose, transl)
+    init_pose, init_transl = upright((0.15, 0.0, 3.3), yaw=0.25)
+    cfg = FitConfig(iters=60, stage_fractions=(1.0, 0.0, 0.0), lr_transl=0.02, lr_pose=0.03, w_keypoints=0.0)
+    f = Fitter(anny_body, {}, target, CAM, cfg, init={"pose": init_pose[0].numpy(), "transl": init_transl[0].numpy(),
+                                                       "betas": np.zeros(6)})
+    res = f.run()
+    err_t = (res.body.transl - transl).norm().item()
+    r_fit = roma.rotvec_to_rotmat(res.body.pose[0, 0])
+    r_true = roma.rotvec_to_rotmat(pose[0, 0])
+    err_r = roma.rotmat_geodesic_distance(r_fit, r_true).item()
+    assert err_t < 0.6 * 0.33 and err_r < 0.6 * 0.25, (err_t, err_r)  # both errors at least 40 % smaller
+    assert res.iou["body"] > 0.8
+
+
+def test_tiny_end_to_end_fit_writes_everything(tmp_path, anny_body, tiny_weights):
+    from fitting.fit_command import read_inputs, run_fit
+
+    pose, transl = upright()
+    target = body_render(anny_body, pose, transl)
+    lab = np.zeros((64, 64), np.uint8)
+    lab[target[..., 0].numpy() > 0.5] = 1
+    lab[24:40, 26:38] = 2  # an "upper garment" patch over the torso
+    seg = tmp_path / "seg.png"
+    Image.fromarray(lab).save(seg)
+    cam = tmp_path / "camera.json"
+    cam.write_text(json.dumps(CAM.to_dict()))
+    inputs = read_inputs(str(seg), "simple", camera=str(cam))
+    assert inputs.garments == ["upper"]
+    out = tmp_path / "out"
+    cfg = FitConfig(iters=14, resolution=64, mc_resolution=33, reextract_every=3)
+    res = run_fit(inputs, str(out), cfg, weights=str(tiny_weights), show_progress=False)
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted(["body.obj", "upper.obj", "upper_canonical.obj", "params.json", "report.json", "overlay.png",
+                            "masks.png", "loss.png"])
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["iterations"] == 14 and set(rep["iou"]) == {"body", "upper"}
+    hist = res.history
+    assert hist[-1]["silhouette"] < hist[0]["silhouette"]  # the one term present in every stage
+    g = [h for h in hist if h["stage"] == 2]
+    assert len(g) == 14 - round(14 * 0.2) - round(14 * 0.35) and "latent_upper" in g[0]
+    params = json.loads((out / "params.json").read_text())
+    assert len(params["garments"]["upper"]["z"]) == 12 and len(params["body"]["pose"]) == 31
+    assert not any(p.name.startswith(".") for p in tmp_path.iterdir())  # no partial folder left
+
+
+def dig(*args, cwd=ROOT):
+    return subprocess.run([sys.executable, "-m", "fitting.cli", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_bad_inputs_one_line_and_no_output(tmp_path, tiny_weights):
+    lab = np.zeros((32, 32), np.uint8)
+    lab[8:24, 12:20] = 5
+    good = tmp_path / "seg.png"
+    Image.fromarray(lab).save(good)
+    trunc = tmp_path / "trunc.png"
+    trunc.write_bytes(good.read_bytes()[:50])
+    empty = tmp_path / "empty.png"
+    Image.fromarray(np.zeros((32, 32), np.uint8)).save(empty)
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"fx": 50, "fy": 50, "cx": 16, "cy": 16, "width": 64, "height": 64}))
+    nan_init = tmp_path / "init.json"
+    nan_init.write_text(json.dumps({"transl": [0, float("nan"), 3]}))
+    cases = [
+        (["--seg", str(trunc)], "unreadable or truncated"),
+        (["--seg", str(empty)], "person is empty"),
+        (["--seg", str(good), "--garments", "lower", "--weights", str(tiny_weights)], "lower_sdf.safetensors: garment SDF weights not found"),
+        (["--seg", str(good), "--garments", "shoes"], "--garments must be"),
+        (["--seg", str(good), "--labels", "nope"], "invalid choice"),
+        (["--seg", str(good), "--camera", str(cam)], "camera is 64x64 but the label map is 32x32"),
+        (["--seg", str(good), "--body-init", str(nan_init)], "transl contains NaN"),
+        (["--seg", str(good), "--weights", str(tmp_path / "no_weights")], "weights not found"),
+    ]
+    for args, message in cases:
+        out = tmp_path / "out"
+        r = dig("fit", *args, "--out", str(out))
+        assert r.returncode != 0, args
+        assert message in r.stderr, (args, r.stderr)
+        if "invalid choice" not in r.stderr:
+            lines = [ln for ln in r.stderr.strip().splitlines() if ln.startswith("dig fit")]
+            assert len(lines) == 1, r.stderr
+        assert not out.exists() or not any(out.iterdir()), args
