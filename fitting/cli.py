@@ -21,6 +21,8 @@ COMMAND_MODULES = (
     "data.commands",
     "fitting.fit_command",
     "dig_models.eval_models",
+    "fitting.eval_synthetic",
+    "fitting.synthetic",
 )
 
 

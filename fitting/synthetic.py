@@ -124,3 +124,47 @@ def save_frame(frame: SyntheticFrame, folder: str | Path) -> None:
         truth[f"{k}_vertices"] = v.numpy()
         truth[f"{k}_faces"] = f.numpy()
     np.savez_compressed(folder / "truth.npz", **truth)
+
+
+def make_example(data: str | Path, sequence: str, frame: int, out: str | Path, resolution: int = 256,
+                 distance: float = 2.8) -> SyntheticFrame:
+    """Render frame ``frame`` of ``data/sequence`` into ``out`` as a `dig fit` input."""
+    from data.formats.sequence import load_sequence
+    from dig_models.body import load_body_model
+
+    folder = Path(data) / sequence
+    if not (folder / "DONE").exists():
+        raise FileNotFoundError(f"{folder}: no finished sequence here")
+    seq = load_sequence(folder)
+    n = seq.num_frames
+    if not -n <= frame < n:
+        raise ValueError(f"{folder}: frame {frame} outside 0..{n - 1}")
+    f = seq.frames
+    sl = slice(frame % n, frame % n + 1)
+    camera = Camera(2.0 * resolution, 2.0 * resolution, resolution / 2, resolution / 2, resolution, resolution)
+    fr = render_frame(load_body_model("anny"), torch.as_tensor(f["betas"][sl]), torch.as_tensor(f["pose"][sl]),
+                      torch.as_tensor(f["transl"][sl]),
+                      {seq.garment["class"]: (f["garment_vertices"][frame % n], seq.template_faces)}, camera, distance)
+    save_frame(fr, out)
+    (Path(out) / "source.json").write_text(json.dumps(
+        {"command": f"dig render-example --data {data} --sequence {sequence} --frame {frame} --out {out} "
+                    f"--resolution {resolution}", "garment": seq.garment["class"], "family": seq.garment.get("family")},
+        indent=2))
+    return fr
+
+
+def register(sub) -> None:
+    """Add ``dig render-example`` to the CLI."""
+    p = sub.add_parser("render-example", help="render a draped dataset frame as a `dig fit` input (seg.png, camera, keypoints)")
+    p.add_argument("--data", default="datasets/dig_default")
+    p.add_argument("--sequence", required=True, help="sequence id in the dataset")
+    p.add_argument("--frame", type=int, default=-1)
+    p.add_argument("--out", required=True)
+    p.add_argument("--resolution", type=int, default=256)
+
+    def run(args):
+        make_example(args.data, args.sequence, args.frame, args.out, args.resolution)
+        print(f"dig render-example: wrote {args.out}/seg.png, camera.json, keypoints.json, truth.npz")
+        return 0
+
+    p.set_defaults(func=run)
