@@ -101,7 +101,8 @@ def recon_table(garment_class: str, data_dir: Path, weights: Path, runs: Path, b
                          "NC": normal_consistency(v, f, gv, gf, NC_SAMPLES),
                          "IR": interpenetration_ratio(v, f, bq)})
         if rows:
-            out[row] = {**_mean(rows), "garments": len(rows), "file": str(path)}
+            out[row] = {**_mean(rows), "garments": len(rows), "steps": meta.get("training", {}).get("steps", "?"),
+                        "file": str(path)}
     return out
 
 
@@ -178,10 +179,12 @@ def deform_sdf_table(garment_class: str, data_dir: Path, weights: Path, runs: Pa
 
     out = {}
     bq = None
-    for tag, variant in (("w/o proc", "no-proc"), ("w/ proc", "full")):
-        path = _sdf_file(garment_class, variant, weights, runs)
-        if not path.is_file():
+    for tag, variants in (("w/o proc", ("no-proc", "no-proc-no-grad")), ("w/ proc", ("full",))):
+        # "w/o proc" prefers the no-proc SDF trained with L_grad; the no-grad one stands in when absent
+        paths = [p for p in (_sdf_file(garment_class, v, weights, runs) for v in variants) if p.is_file()]
+        if not paths:
             continue
+        path, variant = paths[0], paths[0].parent.name
         sdf, latents, meta = load_sdf(path)
         ids = [g for g in meta["garment_ids"] if (data_dir / g / "DONE").is_file()]
         ids = ids[:max_garments] if max_garments else ids
@@ -208,7 +211,7 @@ def deform_sdf_table(garment_class: str, data_dir: Path, weights: Path, runs: Pa
             del methods
         for name, label in (("baseline", "SMPLicit-style"), ("ours", "ours")):
             if rows[name]:
-                out[f"{label} {tag}"] = {**_mean(rows[name]), "frames": len(rows[name])}
+                out[f"{label} {tag}"] = {**_mean(rows[name]), "frames": len(rows[name]), "file": str(path)}
     return out
 
 
