@@ -127,10 +127,16 @@ def save_frame(frame: SyntheticFrame, folder: str | Path) -> None:
 
 
 def make_example(data: str | Path, sequence: str, frame: int, out: str | Path, resolution: int = 256,
-                 distance: float = 2.8) -> SyntheticFrame:
-    """Render frame ``frame`` of ``data/sequence`` into ``out`` as a `dig fit` input."""
+                 distance: float = 2.8, add_garment: str | None = None) -> SyntheticFrame:
+    """Render frame ``frame`` of ``data/sequence`` into ``out`` as a `dig fit` input.
+
+    ``add_garment`` names a second sequence of the other garment class whose canonical
+    template is put on the same body with closest-body-vertex skinning (not simulated), so
+    that one image shows both an upper and a lower garment.
+    """
     from data.formats.sequence import load_sequence
     from dig_models.body import load_body_model
+    from dig_models.skinning import closest_vertex_skinning
 
     folder = Path(data) / sequence
     if not (folder / "DONE").exists():
@@ -142,13 +148,26 @@ def make_example(data: str | Path, sequence: str, frame: int, out: str | Path, r
     f = seq.frames
     sl = slice(frame % n, frame % n + 1)
     camera = Camera(2.0 * resolution, 2.0 * resolution, resolution / 2, resolution / 2, resolution, resolution)
-    fr = render_frame(load_body_model("anny"), torch.as_tensor(f["betas"][sl]), torch.as_tensor(f["pose"][sl]),
-                      torch.as_tensor(f["transl"][sl]),
-                      {seq.garment["class"]: (f["garment_vertices"][frame % n], seq.template_faces)}, camera, distance)
+    body = load_body_model("anny")
+    betas, pose, transl = (torch.as_tensor(f[k][sl]).float() for k in ("betas", "pose", "transl"))
+    garments = {seq.garment["class"]: (f["garment_vertices"][frame % n], seq.template_faces)}
+    if add_garment:
+        other_dir = Path(data) / add_garment
+        if not (other_dir / "DONE").exists():
+            raise FileNotFoundError(f"{other_dir}: no finished sequence here")
+        other = load_sequence(other_dir)
+        if other.garment["class"] in garments:
+            raise ValueError(f"{other_dir}: --add-garment needs the other garment class than {seq.garment['class']}")
+        with torch.no_grad():
+            v = closest_vertex_skinning(body, torch.as_tensor(other.template_vertices).float(), betas,
+                                        body(betas, pose, transl))[0]
+        garments[other.garment["class"]] = (v.numpy(), other.template_faces)
+    fr = render_frame(body, betas, pose, transl, garments, camera, distance)
     save_frame(fr, out)
     (Path(out) / "source.json").write_text(json.dumps(
         {"command": f"dig render-example --data {data} --sequence {sequence} --frame {frame} --out {out} "
-                    f"--resolution {resolution}", "garment": seq.garment["class"], "family": seq.garment.get("family")},
+                    f"--resolution {resolution}" + (f" --add-garment {add_garment}" if add_garment else ""),
+         "garments": sorted(garments), "family": seq.garment.get("family")},
         indent=2))
     return fr
 
@@ -161,9 +180,10 @@ def register(sub) -> None:
     p.add_argument("--frame", type=int, default=-1)
     p.add_argument("--out", required=True)
     p.add_argument("--resolution", type=int, default=256)
+    p.add_argument("--add-garment", help="a sequence of the other garment class to put on the same body")
 
     def run(args):
-        make_example(args.data, args.sequence, args.frame, args.out, args.resolution)
+        make_example(args.data, args.sequence, args.frame, args.out, args.resolution, add_garment=args.add_garment)
         print(f"dig render-example: wrote {args.out}/seg.png, camera.json, keypoints.json, truth.npz")
         return 0
 
