@@ -1,0 +1,56 @@
+"""Seconds per full `dig fit` (256² masks, body + garments) with a breakdown per stage and
+per component, median of ``--repeats`` fits, and the ratio to the closest-vertex-skinning
+baseline fitted in the same run.
+
+    .venv/bin/python benchmarks/fit.py [--example examples/tshirt_trousers] [--repeats 3] [--iters N]
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from fitting.fit import FitConfig  # noqa: E402
+from fitting.fit_command import read_inputs, run_fit  # noqa: E402
+
+COMPONENTS = ("marching_cubes_s", "skinning_mlps_s", "sdf_s", "body_s", "render_s", "backward_s")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--example", default="examples/tshirt_trousers")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--iters", type=int, default=None)
+    ap.add_argument("--resolution", type=int, default=256)
+    args = ap.parse_args()
+    ex = Path(args.example)
+    inputs = read_inputs(str(ex / "seg.png"), "cihp", camera=str(ex / "camera.json"), keypoints=str(ex / "keypoints.json"))
+    cfg = replace(FitConfig(resolution=args.resolution), **({"iters": args.iters} if args.iters else {}))
+    rows = {}
+    for skinning in ("learned", "closest"):
+        runs = []
+        for r in range(args.repeats):
+            with tempfile.TemporaryDirectory() as d:
+                res = run_fit(inputs, str(Path(d) / "out"), replace(cfg, seed=r), skinning=skinning, show_progress=False)
+            runs.append(res)
+        rows[skinning] = runs
+    print(f"example {ex} ({', '.join(inputs.garments)}), {cfg.iters} iterations, {args.resolution}² masks, "
+          f"median of {args.repeats}")
+    print(f"{'':22}" + "".join(f"{k:>12}" for k in rows))
+    keys = ["total_s", "global", "body", "garments", *COMPONENTS]
+    med = {k: {key: statistics.median(r.seconds.get(key, 0.0) for r in runs) for key in keys} for k, runs in rows.items()}
+    for key in keys:
+        print(f"{key:22}" + "".join(f"{med[k][key]:>12.1f}" for k in rows))
+    for k, runs in rows.items():
+        ious = [sum(r.iou.values()) / len(r.iou) for r in runs]
+        print(f"{'mean IoU ' + k:22}{statistics.median(ious):>12.3f}")
+    print(f"ratio learned / closest (total): {med['learned']['total_s'] / med['closest']['total_s']:.2f}")
+
+
+if __name__ == "__main__":
+    main()
