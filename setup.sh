@@ -21,3 +21,8 @@ echo "== installing dig (torch==2.13.0 is the CPU build)"
 
 echo "== dig doctor"
 .venv/bin/dig doctor
+
+echo "== main job: dig fit on the shipped example (examples/README.md)"
+.venv/bin/dig fit --seg examples/tshirt_trousers/seg.png --camera examples/tshirt_trousers/camera.json \
+    --keypoints examples/tshirt_trousers/keypoints.json --out out/tshirt_trousers --overwrite
+echo "== done: look at out/tshirt_trousers/overlay.png, masks.png and report.json"
