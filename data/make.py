@@ -88,7 +88,14 @@ def plan(cfg: MakeConfig) -> list[dict]:
             gseed = cfg.seed * 100_000 + gi * 10_000 + i
             out.append({"id": f"{split}_{cls}_{i:03d}_{fam}", "split": split, "class": cls, "family": fam,
                         "garment_seed": gseed, "motion_seed": gseed})
-    return out
+    # interleave the classes (train upper 0, train lower 0, upper 1, ...) so that a dataset still being
+    # made, or stopped early, holds both classes in equal numbers
+    rank = {}
+    for e in out:
+        k = (e["split"], e["class"])
+        rank[e["id"]] = (e["split"] != "train", rank.get(k, 0), e["class"] != "upper")
+        rank[k] = rank.get(k, 0) + 1
+    return sorted(out, key=lambda e: rank[e["id"]])
 
 
 def _cmu_corpora(body):
