@@ -1,0 +1,563 @@
+"""`dig batch`: reconstruct a whole collection, resumable and failure-isolated.
+
+INPUT is a folder with one sub-folder per item holding the `dig fit` inputs under fixed
+names (:data:`FILE_NAMES`: ``seg.png`` required; ``photo.jpg`` or ``photo.png``,
+``inst.png``, ``keypoints.json``, ``camera.json`` optional; ``item.json`` with per-item
+options :data:`ITEM_OPTIONS`), or a CSV / JSONL manifest with one row per item (columns
+``item``, ``seg``, ``photo``, ``inst``, ``keypoints``, ``camera`` and the option names;
+paths relative to the manifest).
+
+Output DIR::
+
+    DIR/<item>/        exactly what `dig fit` writes, plus batch.json (the completion marker)
+    DIR/logs/<item>.log  per-item log (inputs, result or traceback)
+    DIR/summary.csv    item, status, IoU per class, seconds (rewritten after every item)
+    DIR/failures.jsonl item, error line (failures of the latest run)
+
+Who writes what: the driver reads each item's input files and sends their *bytes* to a
+worker (a local process or a Ray task, possibly on another machine); the worker fits in a
+private temporary folder and returns the output files' bytes; only the driver writes DIR.
+An item is committed by writing its files and, last, ``batch.json`` into a hidden
+``DIR/.partial/`` folder, then renaming that folder to ``DIR/<item>`` (one atomic rename),
+so ``DIR/<item>`` exists only complete. A rerun skips items whose marker exists and retries
+everything else: after ``kill -9`` no item is lost or done twice.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import logging
+import os
+import shutil
+import tempfile
+import time
+import traceback
+import uuid
+from collections import deque
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+logger = logging.getLogger(__name__)
+
+# role -> accepted file names inside an item folder (first match wins; two matches is an error)
+FILE_NAMES = {"seg": ("seg.png",), "photo": ("photo.jpg", "photo.png"), "inst": ("inst.png",),
+              "keypoints": ("keypoints.json",), "camera": ("camera.json",)}
+ITEM_OPTIONS = {"person": int, "labels": str, "garments": str, "seed": int, "iters": int, "resolution": int}
+MARKER = "batch.json"
+CLASSES = ("body", "upper", "lower")
+RESERVED = {"logs"}
+
+
+@dataclass(frozen=True)
+class BatchItem:
+    """One item: its input files by role (:data:`FILE_NAMES`), its options, or why it is broken."""
+
+    name: str
+    files: dict = field(default_factory=dict)     # role -> Path
+    options: dict = field(default_factory=dict)   # subset of ITEM_OPTIONS
+    error: str | None = None                      # found while listing: the item fails without a fit
+
+
+@dataclass(frozen=True)
+class FitJob:
+    """Fit options shared by every item (the `dig fit` flags); item.json may override some."""
+
+    labels: str = "cihp"
+    garments: str = "auto"
+    iters: int | None = None
+    resolution: int = 256
+    seed: int = 0
+    device: str = "auto"
+    body: str = "anny"
+    weights: str | None = None
+    skinning: str = "learned"
+
+
+# ---------------------------------------------------------------------------------------------
+# Listing the items
+
+
+def _check_options(opts: dict, source: str) -> dict:
+    """Validate per-item options; raises ValueError naming ``source`` and the bad key."""
+    bad = sorted(set(opts) - set(ITEM_OPTIONS))
+    if bad:
+        raise ValueError(f"{source}: unknown option(s) {', '.join(bad)}; allowed: {', '.join(ITEM_OPTIONS)}")
+    out = {}
+    for k, v in opts.items():
+        if v is None or v == "":
+            continue
+        kind = ITEM_OPTIONS[k]
+        try:
+            if kind is int and (isinstance(v, bool) or (isinstance(v, float) and not v.is_integer())):
+                raise ValueError
+            out[k] = kind(v)
+        except (TypeError, ValueError):
+            raise ValueError(f"{source}: option {k} must be {kind.__name__}, got {v!r}") from None
+    if out.get("iters", 1) < 1 or out.get("resolution", 16) < 16:
+        raise ValueError(f"{source}: iters must be >= 1 and resolution >= 16, got {out}")
+    return out
+
+
+def _check_name(name: str, source: str) -> None:
+    if not name or name.startswith(".") or "/" in name or "\\" in name or name in RESERVED:
+        raise ValueError(f"{source}: item name {name!r} is not usable as a folder name")
+
+
+def _folder_item(d: Path) -> BatchItem:
+    files, problems = {}, []
+    for role, names in FILE_NAMES.items():
+        found = [d / n for n in names if (d / n).is_file()]
+        if len(found) > 1:
+            problems.append(f"{d}: both {' and '.join(p.name for p in found)}; keep one")
+        elif found:
+            files[role] = found[0]
+    if "seg" not in files:
+        problems.append(f"{d / 'seg.png'}: label map not found")
+    opts = {}
+    if (d / "item.json").is_file():
+        try:
+            raw = json.loads((d / "item.json").read_text())
+            if not isinstance(raw, dict):
+                raise ValueError(f"{d / 'item.json'}: must hold a JSON object")
+            opts = _check_options(raw, str(d / "item.json"))
+        except json.JSONDecodeError as e:
+            problems.append(f"{d / 'item.json'}: not valid JSON ({e})")
+        except ValueError as e:
+            problems.append(str(e))
+    return BatchItem(d.name, files, opts, problems[0] if problems else None)
+
+
+def _manifest_rows(path: Path) -> list[dict]:
+    text = path.read_text()
+    if path.suffix.lower() == ".csv":
+        rows = list(csv.DictReader(io.StringIO(text)))
+        if rows and None in rows[0]:
+            raise ValueError(f"{path}: a row has more cells than the header")
+        return rows
+    rows = []
+    for i, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: line {i} is not valid JSON ({e.msg})") from None
+        if not isinstance(row, dict):
+            raise ValueError(f"{path}: line {i} must be a JSON object")
+        rows.append(row)
+    return rows
+
+
+def _manifest_items(path: Path) -> list[BatchItem]:
+    rows = _manifest_rows(path)
+    known = {"item", *FILE_NAMES, *ITEM_OPTIONS}
+    items = []
+    for i, row in enumerate(rows, 1):
+        where = f"{path}: row {i}"
+        unknown = sorted(set(row) - known)
+        if unknown:
+            raise ValueError(f"{where}: unknown column(s) {', '.join(unknown)}; allowed: {', '.join(sorted(known))}")
+        if not row.get("seg"):
+            raise ValueError(f"{where}: the seg column is empty")
+        name = str(row.get("item") or Path(str(row["seg"])).parent.name or f"item{i:04d}")
+        _check_name(name, where)
+        files, error = {}, None
+        for role in FILE_NAMES:
+            if row.get(role):
+                p = Path(str(row[role]))
+                files[role] = p if p.is_absolute() else path.parent / p
+                if not files[role].is_file() and error is None:
+                    error = f"{files[role]}: {role} file not found"
+        try:
+            opts = _check_options({k: row[k] for k in ITEM_OPTIONS if k in row}, where)
+        except ValueError as e:
+            opts, error = {}, error or str(e)
+        items.append(BatchItem(name, files, opts, error))
+    return items
+
+
+def list_items(source: str | Path) -> list[BatchItem]:
+    """The items of a batch folder or manifest, in a stable order.
+
+    Raises ValueError / FileNotFoundError (the whole batch cannot start) for a missing
+    INPUT, an unreadable manifest, duplicate names or no items; a broken *item* is
+    returned with its ``error`` set instead, so that the other items still run.
+    """
+    source = Path(source)
+    if not source.exists():
+        raise FileNotFoundError(f"{source}: batch input not found")
+    if source.is_dir():
+        items = [_folder_item(d) for d in sorted(source.iterdir()) if d.is_dir() and not d.name.startswith(".")]
+        for it in items:
+            _check_name(it.name, str(source))
+    elif source.suffix.lower() in (".csv", ".jsonl"):
+        items = _manifest_items(source)
+    else:
+        raise ValueError(f"{source}: batch input must be a folder of item folders or a .csv / .jsonl manifest")
+    if not items:
+        raise ValueError(f"{source}: no items (expected one sub-folder, or row, per item)")
+    seen = set()
+    for it in items:
+        if it.name in seen:
+            raise ValueError(f"{source}: item name {it.name!r} appears twice")
+        seen.add(it.name)
+    return items
+
+
+# ---------------------------------------------------------------------------------------------
+# The worker side: bytes in, bytes out (runs in a local process or a Ray task)
+
+_WORKER: dict = {}  # cache: threads already configured in this process
+
+
+def setup_worker(threads: int, device: str = "auto") -> None:
+    """Limit torch and Dr.Jit to ``threads`` threads in this process (once)."""
+    if _WORKER.get("threads") == threads:
+        return
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(threads)
+    import torch
+
+    torch.set_num_threads(threads)
+    from fitting.backend import init_mitsuba
+
+    init_mitsuba(device)
+    import drjit as dr
+
+    dr.set_thread_count(threads)  # Dr.Jit's LLVM pool would otherwise use every core of the machine
+    _WORKER["threads"] = threads
+
+
+def fit_payload(name: str, payload: dict, options: dict, job: FitJob, threads: int = 1) -> dict:
+    """Fit one item from its input bytes; never raises for a bad item.
+
+    Args:
+        payload: role -> (original path, file bytes), as read by the driver.
+        options: per-item overrides (:data:`ITEM_OPTIONS`).
+
+    Returns:
+        dict with ``item``, ``status`` ('ok' or 'failed'), ``error`` (one line, naming the
+        original file), ``iou`` (class -> IoU), ``seconds``, ``files`` (output name -> bytes),
+        ``log`` (text).
+    """
+    t0 = time.perf_counter()
+    log = io.StringIO()
+    handler = logging.StreamHandler(log)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.addHandler(handler)
+    old_level = root.level
+    root.setLevel(logging.INFO)
+    tmp = Path(tempfile.mkdtemp(prefix="dig-batch-"))
+    renames = {}
+    try:
+        logger.info("item %s on %s (pid %d, %d threads): options %s", name, os.uname().nodename, os.getpid(),
+                    threads, options)
+        setup_worker(threads, job.device)
+        from fitting.fit import FitConfig
+        from fitting.fit_command import read_inputs, run_fit
+
+        local = {}
+        for role, (orig, data) in payload.items():
+            p = tmp / "in" / role / Path(orig).name
+            p.parent.mkdir(parents=True)
+            p.write_bytes(data)
+            local[role] = str(p)
+            renames[str(p)] = orig
+        opt = {**{"labels": job.labels, "garments": job.garments, "seed": job.seed, "iters": job.iters,
+                  "resolution": job.resolution}, **options}
+        inputs = read_inputs(local["seg"], opt["labels"], local.get("photo"), local.get("inst"), opt.get("person"),
+                             local.get("keypoints"), local.get("camera"), None, opt["garments"])
+        inputs = replace(inputs, source=payload["seg"][0])
+        cfg = replace(FitConfig(), seed=opt["seed"], resolution=opt["resolution"])
+        if opt["iters"] is not None:
+            cfg = replace(cfg, iters=opt["iters"])
+        result = run_fit(inputs, str(tmp / "out"), cfg, job.body, job.device, job.weights, job.skinning,
+                         show_progress=False)
+        files = {p.name: p.read_bytes() for p in sorted((tmp / "out").iterdir()) if p.is_file()}
+        iou = {k: float(v) for k, v in result.iou.items()}
+        logger.info("item %s: IoU %s; fit %.1f s", name, iou, result.seconds["total_s"])
+        return {"item": name, "status": "ok", "error": None, "iou": iou, "seconds": time.perf_counter() - t0,
+                "files": files, "log": log.getvalue()}
+    except Exception as e:  # noqa: BLE001 - failure isolation: any error of one item is that item's failure
+        line = " ".join(str(e).split()) or type(e).__name__
+        for local_path, orig in renames.items():  # name the user's file, not the worker's copy
+            line = line.replace(local_path, orig)
+        logger.info("item %s failed:\n%s", name, traceback.format_exc())
+        return {"item": name, "status": "failed", "error": line, "iou": {}, "seconds": time.perf_counter() - t0,
+                "files": {}, "log": log.getvalue()}
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(old_level)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def failure(name: str, error: str, seconds: float = 0.0, log: str = "") -> dict:
+    """A result dict for an item that failed outside :func:`fit_payload`."""
+    return {"item": name, "status": "failed", "error": error, "iou": {}, "seconds": seconds, "files": {},
+            "log": log or f"{error}\n"}
+
+
+# ---------------------------------------------------------------------------------------------
+# Local process pool
+
+
+def local_pool_results(tasks, fn, workers: int, initializer=None, initargs=()):
+    """Yield ``fn(*args)`` for each ``(key, args)`` in ``tasks`` as workers finish, in any order.
+
+    At most ``workers`` tasks are in flight. When a worker process dies (crash, OOM kill),
+    the pool is rebuilt; the tasks that were in flight are retried one at a time, so a task
+    that kills its worker again is identified and yields ``failure(...)`` while the others
+    complete.
+
+    Yields:
+        ``(key, result)``, where result is ``fn``'s return or a :func:`failure` dict.
+    """
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    # spawn: the driver may hold threads (tqdm, Ray); forking those is unsafe
+    make = lambda: ProcessPoolExecutor(workers, mp.get_context("spawn"), initializer, initargs)  # noqa: E731
+    pending, suspects = deque(tasks), deque()
+    pool, inflight, solo = make(), {}, False
+    try:
+        while pending or suspects or inflight:
+            if not inflight and suspects:
+                key, args = suspects.popleft()
+                inflight[pool.submit(fn, *args)] = (key, args)
+                solo = True
+            while not solo and pending and len(inflight) < workers:
+                key, args = pending.popleft()
+                inflight[pool.submit(fn, *args)] = (key, args)
+            done, _ = wait(list(inflight), return_when=FIRST_COMPLETED)
+            broken = False
+            for fut in done:
+                try:
+                    res = fut.result()
+                except BrokenProcessPool:
+                    broken = True
+                    continue
+                yield inflight.pop(fut)[0], res
+            if broken:
+                if solo:
+                    (key, _), = inflight.values()
+                    yield key, failure(key, "worker process died while fitting this item (crash or out of memory)")
+                else:
+                    suspects.extend(inflight.values())
+                inflight.clear()
+                pool.shutdown(wait=False, cancel_futures=True)
+                pool, solo = make(), False
+            elif solo and not inflight:
+                solo = False
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# The driver: the only writer of DIR
+
+
+def _atomic_write(path: Path, data: bytes | str) -> None:
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    tmp.write_bytes(data.encode() if isinstance(data, str) else data)
+    os.replace(tmp, path)
+
+
+def read_marker(out: Path, name: str) -> dict | None:
+    """The completion marker of ``out/name`` or None when the item is not complete."""
+    try:
+        return json.loads((out / name / MARKER).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+class BatchWriter:
+    """Commits results into DIR and keeps summary.csv / failures.jsonl current."""
+
+    def __init__(self, out: Path, items: list[BatchItem]):
+        self.out, self.items = out, items
+        self.run_id = uuid.uuid4().hex[:12]
+        self.partial = out / ".partial"
+        (out / "logs").mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(self.partial, ignore_errors=True)  # a killed run's uncommitted folders
+        self.partial.mkdir()
+        self.rows = {}
+        self.skipped = []
+        for it in items:
+            m = read_marker(out, it.name)
+            if m is not None:
+                self.rows[it.name] = {"status": "ok", "iou": m.get("iou", {}), "seconds": m.get("seconds", 0.0)}
+                self.skipped.append(it.name)
+        self.failures: dict[str, str] = {}
+
+    def commit(self, res: dict) -> None:
+        name = res["item"]
+        _atomic_write(self.out / "logs" / f"{name}.log", res.get("log", ""))
+        if res["status"] == "ok":
+            tmp = self.partial / f"{name}.{uuid.uuid4().hex[:8]}"
+            tmp.mkdir()
+            for fname, data in res["files"].items():
+                (tmp / fname).write_bytes(data)
+            marker = {"item": name, "status": "ok", "iou": res["iou"], "seconds": round(res["seconds"], 3),
+                      "run": self.run_id, "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                      "files": sorted(res["files"])}
+            _atomic_write(tmp / MARKER, json.dumps(marker, indent=1))  # last: the folder is complete
+            dest = self.out / name
+            if dest.exists():  # a folder without marker (not ours: ours appear complete); set it aside
+                shutil.move(str(dest), str(self.partial / f"{name}.stale.{uuid.uuid4().hex[:8]}"))
+            os.replace(tmp, dest)  # the commit: one rename
+            self.failures.pop(name, None)
+        else:
+            self.failures[name] = res["error"]
+        self.rows[name] = {"status": res["status"], "iou": res["iou"], "seconds": res["seconds"]}
+        self.write_tables()
+
+    def write_tables(self) -> None:
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(["item", "status", *(f"iou_{c}" for c in CLASSES), "seconds"])
+        for it in self.items:
+            r = self.rows.get(it.name, {"status": "pending", "iou": {}, "seconds": None})
+            w.writerow([it.name, r["status"], *(f"{r['iou'][c]:.4f}" if c in r["iou"] else "" for c in CLASSES),
+                        "" if r["seconds"] is None else f"{r['seconds']:.2f}"])
+        _atomic_write(self.out / "summary.csv", buf.getvalue())
+        lines = "".join(json.dumps({"item": n, "error": e}) + "\n" for n, e in self.failures.items())
+        _atomic_write(self.out / "failures.jsonl", lines)
+
+    def close(self) -> None:
+        shutil.rmtree(self.partial, ignore_errors=True)
+
+
+@dataclass
+class BatchSummary:
+    ok: list[str]          # fitted in this run
+    skipped: list[str]     # complete from an earlier run
+    failed: dict           # item -> error line
+    seconds: float
+
+    def line(self, out) -> str:
+        rate = 60.0 * len(self.ok) / self.seconds if self.seconds > 0 else 0.0
+        s = (f"{out}: {len(self.ok) + len(self.skipped)} ok ({len(self.ok)} fitted, {len(self.skipped)} skipped "
+             f"as complete), {len(self.failed)} failed; {self.seconds:.1f} s, {rate:.1f} items/min")
+        return s + (f"; errors in {Path(out) / 'failures.jsonl'}" if self.failed else "")
+
+
+def cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS
+        return os.cpu_count() or 1
+
+
+def _payload(it: BatchItem) -> dict:
+    """role -> (path, bytes); raises OSError naming an unreadable file."""
+    out = {}
+    for role, p in it.files.items():
+        try:
+            out[role] = (str(p), Path(p).read_bytes())
+        except OSError as e:
+            raise OSError(f"{p}: cannot read ({e.strerror or e})") from None
+    return out
+
+
+def run_batch(items: list[BatchItem], out: str | Path, job: FitJob = FitJob(), workers: int = 1,
+              ray: str | None = None, show_progress: bool = True) -> BatchSummary:
+    """Fit every item not yet complete in ``out``; returns what happened.
+
+    Args:
+        workers: local worker processes (each with ``cores() // workers`` threads), or with
+            ``ray``, the number of items per machine's cores (task ``num_cpus``).
+        ray: None (local pool), ``'auto'`` (start a local Ray cluster) or a cluster address.
+    """
+    from tqdm import tqdm
+
+    if workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {workers}")
+    out = Path(out)
+    t0 = time.perf_counter()
+    writer = BatchWriter(out, items)
+    todo = [it for it in items if it.name not in writer.skipped]
+    threads = max(1, cores() // workers)
+    ok = []
+    bar = tqdm(total=len(todo), desc="batch", unit="item", disable=not show_progress, dynamic_ncols=True)
+
+    def done(res):
+        writer.commit(res)
+        if res["status"] == "ok":
+            ok.append(res["item"])
+            msg = ", ".join(f"{k} {v:.3f}" for k, v in res["iou"].items())
+            msg = f"{res['item']}: ok, IoU {msg} ({res['seconds']:.1f} s)"
+        else:
+            msg = f"{res['item']}: FAILED: {res['error']}"
+        logger.info(msg)
+        if show_progress:
+            bar.write(msg)
+        bar.update(1)
+        bar.set_postfix(ok=len(ok), failed=len(writer.failures))
+
+    tasks = []
+    for it in todo:
+        if it.error:
+            done(failure(it.name, it.error))
+            continue
+        try:
+            tasks.append((it.name, (it.name, _payload(it), it.options, job, threads)))
+        except OSError as e:
+            done(failure(it.name, str(e)))
+    try:
+        if ray:
+            from fitting.batch_ray import ray_results
+
+            results = ray_results(tasks, ray, threads)
+        else:
+            results = local_pool_results(tasks, fit_payload, min(workers, max(1, len(tasks))))
+        for _, res in results:
+            done(res)
+    finally:
+        bar.close()
+    writer.close()
+    return BatchSummary(ok, writer.skipped, dict(writer.failures), time.perf_counter() - t0)
+
+
+def _cmd_batch(args) -> int:
+    import sys
+
+    if args.iters is not None and args.iters < 1:
+        raise ValueError(f"--iters must be >= 1, got {args.iters}")
+    items = list_items(args.input)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out}: exists and is not a folder")
+    job = FitJob(args.labels, args.garments, args.iters, args.resolution, args.seed, args.device, args.body,
+                 args.weights, args.skinning)
+    summary = run_batch(items, out, job, args.workers, args.ray, show_progress=not args.no_progress)
+    print(f"dig batch: {summary.line(out)}", file=sys.stderr if summary.failed else sys.stdout)
+    return 1 if summary.failed else 0
+
+
+def register(sub) -> None:
+    """Add ``dig batch`` to the CLI."""
+    p = sub.add_parser("batch", help="fit a folder or manifest of segmented photos (resumable; local pool or Ray)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("input", help="folder with one sub-folder per item (seg.png, photo.jpg|png, inst.png, "
+                                 "keypoints.json, camera.json, item.json), or a .csv / .jsonl manifest")
+    p.add_argument("--out", required=True, help="output folder (rerun with the same one to resume)")
+    p.add_argument("--workers", type=int, default=max(1, cores() // 2),
+                   help="local worker processes; torch / Dr.Jit threads per worker = cores // workers")
+    p.add_argument("--ray", metavar="auto|ADDRESS", help="run items as Ray tasks: 'auto' starts a local cluster, "
+                                                         "an address (host:port or ray://...) joins one")
+    p.add_argument("--labels", default="cihp", choices=("cihp", "lip", "atr", "simple"), help="label convention")
+    p.add_argument("--garments", default="auto", help="auto, upper, lower or upper,lower")
+    p.add_argument("--iters", type=int, help="total iterations per fit (default: FitConfig.iters)")
+    p.add_argument("--resolution", type=int, default=256, help="longest side of the rendered masks")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="Mitsuba device")
+    p.add_argument("--body", default="anny", help="body model: anny or smpl:PATH")
+    p.add_argument("--weights", help="folder with {class}_sdf/_skinning.safetensors (default: shipped); "
+                                     "with Ray it must exist on every machine")
+    p.add_argument("--skinning", default="learned", choices=("learned", "closest"))
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_batch)
