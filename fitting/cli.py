@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "data.preprocess_commands",
     "data.commands",
     "fitting.fit_command",
+    "fitting.batch",
     "dig_models.eval_models",
     "fitting.eval_synthetic",
     "fitting.synthetic",
