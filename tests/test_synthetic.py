@@ -1,0 +1,50 @@
+"""Synthetic fitting inputs: camera placement, CIHP label maps, keypoints."""
+import numpy as np
+import torch
+
+from fitting.camera import Camera
+from fitting.inputs import load_keypoints
+from fitting.labels import LOWER, UPPER, to_dig_labels
+from fitting.synthetic import CIHP_UPPER, body_part_labels, render_frame, to_camera_frame
+
+
+def test_camera_placement_is_a_rigid_map(anny_body):
+    g = torch.Generator().manual_seed(0)
+    pose = 0.2 * torch.randn(1, 31, 3, generator=g)
+    transl = torch.tensor([[0.1, -0.2, 0.3]])
+    pose_c, transl_c, r, t = to_camera_frame(pose, transl, 2.5)
+    world = anny_body(None, pose, transl).vertices[0]
+    cam = anny_body(None, pose_c, transl_c).vertices[0]
+    assert torch.allclose(world @ r.T + t, cam, atol=1e-5)
+    assert cam[:, 2].min() > 1.5  # in front of the camera
+    head, feet = cam[:, 1].min(), cam[:, 1].max()
+    assert head < 0 < feet  # upright: head at the top of the image (y down)
+
+
+def test_label_map_and_keypoints(anny_body, tmp_path):
+    body = anny_body
+    parts = body_part_labels(body)
+    assert set(parts.unique().tolist()) <= {10, 13, 14, 15, 16, 17, 18, 19} and (parts == 13).any()
+    # a "shirt": the torso faces of the canonical body pushed 2 cm out along the normals
+    import trimesh
+
+    c = body().canonical_vertices[0]
+    m = trimesh.Trimesh(c.numpy(), body.faces.numpy(), process=False)
+    torso = body.faces[parts == 10]
+    shirt_v = (c + 0.02 * torch.as_tensor(m.vertex_normals, dtype=torch.float32)).numpy()
+    cam = Camera(180.0, 180.0, 64.0, 64.0, 128, 128)  # the whole body fits the image
+    fr = render_frame(body, torch.zeros(1, 6), torch.zeros(1, 31, 3), torch.zeros(1, 3),
+                      {"upper": (shirt_v, torso.numpy())}, cam, distance=2.8, spp=16)
+    lab = fr.labels
+    assert lab.shape == (128, 128) and (lab == CIHP_UPPER).sum() > 300
+    dig = to_dig_labels(lab, "cihp")
+    assert (dig == UPPER).sum() == (lab == CIHP_UPPER).sum() and (dig == LOWER).sum() == 0
+    assert (lab == 13).sum() > 20  # the face is visible above the shirt
+    import json
+
+    p = tmp_path / "kp.json"
+    p.write_text(json.dumps(fr.keypoints))
+    kp = load_keypoints(p, lab > 0)
+    xy = np.round(kp.xy).astype(int)
+    inside = [(lab[y, x] > 0) for x, y in xy if 0 <= x < 128 and 0 <= y < 128]
+    assert len(inside) == 14 and np.mean(inside) > 0.8  # joints project onto the person
