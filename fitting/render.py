@@ -233,8 +233,10 @@ class MaskRenderer:
         self._check(meshes)
         self._ensure_slots(len(meshes))
         device = meshes[0].vertices.device
-        verts = [m.vertices.to(torch.float32).contiguous() for m in meshes]
-        faces = [m.faces.to(torch.int32).contiguous() for m in meshes]
+        # the CUDA variant exchanges CUDA tensors with torch; the LLVM one CPU tensors
+        rdev = "cuda" if self.info.device == "cuda" else "cpu"
+        verts = [m.vertices.to(rdev, torch.float32).contiguous() for m in meshes]
+        faces = [m.faces.to(rdev, torch.int32).contiguous() for m in meshes]
         labels = [int(m.label) for m in meshes]
         images = self._wrapped(verts, faces, labels, int(spp or self.spp), int(seed) * 4)
         out = torch.cat([im.to(device) for im in images], dim=-1)[..., : self.num_classes]
