@@ -230,6 +230,22 @@ def setup_worker(threads: int, device: str = "auto") -> None:
     _WORKER["threads"] = threads
 
 
+def exit_with_parent(parent_pid: int, interval: float = 0.5) -> None:
+    """Pool initializer: end this worker when the driver dies (``kill -9`` leaves no orphans).
+
+    A pool worker blocked on its task queue never notices a dead parent by itself, so a
+    daemon thread polls the parent pid.
+    """
+    import threading
+
+    def watch():
+        while os.getppid() == parent_pid:
+            time.sleep(interval)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="dig-batch-parent-watch", daemon=True).start()
+
+
 def fit_payload(name: str, payload: dict, options: dict, job: FitJob, threads: int = 1) -> dict:
     """Fit one item from its input bytes; never raises for a bad item.
 
@@ -321,17 +337,23 @@ def local_pool_results(tasks, fn, workers: int, initializer=None, initargs=()):
 
     # spawn: the driver may hold threads (tqdm, Ray); forking those is unsafe
     make = lambda: ProcessPoolExecutor(workers, mp.get_context("spawn"), initializer, initargs)  # noqa: E731
-    pending, suspects = deque(tasks), deque()
+    pending, suspects = iter(tasks), deque()  # pulled only when a worker is free
     pool, inflight, solo = make(), {}, False
     try:
-        while pending or suspects or inflight:
+        exhausted = False
+        while not exhausted or suspects or inflight:
             if not inflight and suspects:
                 key, args = suspects.popleft()
                 inflight[pool.submit(fn, *args)] = (key, args)
                 solo = True
-            while not solo and pending and len(inflight) < workers:
-                key, args = pending.popleft()
-                inflight[pool.submit(fn, *args)] = (key, args)
+            while not solo and not exhausted and len(inflight) < workers:
+                task = next(pending, None)
+                if task is None:
+                    exhausted = True
+                    break
+                inflight[pool.submit(fn, *task[1])] = task
+            if not inflight:
+                continue
             done, _ = wait(list(inflight), return_when=FIRST_COMPLETED)
             broken = False
             for fut in done:
@@ -382,6 +404,7 @@ class BatchWriter:
         self.run_id = uuid.uuid4().hex[:12]
         self.partial = out / ".partial"
         (out / "logs").mkdir(parents=True, exist_ok=True)
+        self._lock = _lock(out)  # before touching .partial: another driver may be committing into it
         shutil.rmtree(self.partial, ignore_errors=True)  # a killed run's uncommitted folders
         self.partial.mkdir()
         self.rows = {}
@@ -429,6 +452,20 @@ class BatchWriter:
 
     def close(self) -> None:
         shutil.rmtree(self.partial, ignore_errors=True)
+        self._lock.close()  # releases the flock
+
+
+def _lock(out: Path):
+    """An exclusive lock on ``out/.lock`` (released by the OS if the driver is killed)."""
+    import fcntl
+
+    fh = open(out / ".lock", "a")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.close()
+        raise RuntimeError(f"{out}: another dig batch is writing this folder (it holds {out / '.lock'})") from None
+    return fh
 
 
 @dataclass
@@ -478,7 +515,17 @@ def run_batch(items: list[BatchItem], out: str | Path, job: FitJob = FitJob(), w
         raise ValueError(f"--workers must be >= 1, got {workers}")
     out = Path(out)
     t0 = time.perf_counter()
-    writer = BatchWriter(out, items)
+    ray_mod = started = None
+    if ray:  # connect first: a bad address fails before DIR is touched
+        from fitting.batch_ray import connect
+
+        ray_mod, started = connect(ray)
+    try:
+        writer = BatchWriter(out, items)
+    except BaseException:
+        if started:
+            ray_mod.shutdown()
+        raise
     todo = [it for it in items if it.name not in writer.skipped]
     threads = max(1, cores() // workers)
     ok = []
@@ -498,27 +545,34 @@ def run_batch(items: list[BatchItem], out: str | Path, job: FitJob = FitJob(), w
         bar.update(1)
         bar.set_postfix(ok=len(ok), failed=len(writer.failures))
 
-    tasks = []
-    for it in todo:
-        if it.error:
-            done(failure(it.name, it.error))
-            continue
-        try:
-            tasks.append((it.name, (it.name, _payload(it), it.options, job, threads)))
-        except OSError as e:
-            done(failure(it.name, str(e)))
-    try:
-        if ray:
-            from fitting.batch_ray import ray_results
+    def tasks(runnable):
+        # lazily: an item's input bytes are read only when a worker is about to take it
+        for it in runnable:
+            try:
+                yield it.name, (it.name, _payload(it), it.options, job, threads)
+            except OSError as e:
+                done(failure(it.name, str(e)))
 
-            results = ray_results(tasks, ray, threads)
-        else:
-            results = local_pool_results(tasks, fit_payload, min(workers, max(1, len(tasks))))
-        for _, res in results:
-            done(res)
+    try:
+        for it in todo:
+            if it.error:
+                done(failure(it.name, it.error))
+        runnable = [it for it in todo if not it.error]
+        if runnable:
+            if ray:
+                from fitting.batch_ray import ray_results
+
+                results = ray_results(tasks(runnable), ray_mod, threads)
+            else:
+                results = local_pool_results(tasks(runnable), fit_payload, min(workers, len(runnable)),
+                                             exit_with_parent, (os.getpid(),))
+            for _, res in results:
+                done(res)
     finally:
         bar.close()
-    writer.close()
+        writer.close()
+        if started:
+            ray_mod.shutdown()
     return BatchSummary(ok, writer.skipped, dict(writer.failures), time.perf_counter() - t0)
 
 

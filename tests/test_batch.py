@@ -235,3 +235,20 @@ def test_cli_bad_input_one_line_no_output(tmp_path):
     r = dig("batch", str(tmp_path / "empty"), "--out", str(tmp_path / "out"), "--workers", "0")
     assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1 and "no items" in r.stderr
     assert not (tmp_path / "out").exists()
+    (tmp_path / "empty" / "a").mkdir()
+    r = dig("batch", str(tmp_path / "empty"), "--out", str(tmp_path / "out"), "--ray", "127.0.0.1:1")
+    assert r.returncode == 1 and r.stderr.strip().splitlines()[-1].startswith(
+        "dig batch: error: --ray 127.0.0.1:1: cannot start or join a Ray cluster (nothing answers at 127.0.0.1:1")
+    assert not (tmp_path / "out").exists()  # checked before DIR is made
+
+
+def test_one_driver_per_output_folder(tmp_path):
+    from fitting.batch import BatchItem, BatchWriter
+
+    items = [BatchItem("a")]
+    w = BatchWriter(tmp_path, items)
+    with pytest.raises(RuntimeError, match="another dig batch is writing this folder"):
+        BatchWriter(tmp_path, items)
+    w.close()
+    BatchWriter(tmp_path, items).close()  # released
+    assert (tmp_path / "summary.csv").exists() is False and not (tmp_path / ".partial").exists()
