@@ -13,6 +13,7 @@ Output DIR::
     DIR/logs/<item>.log  per-item log (inputs, result or traceback)
     DIR/summary.csv    item, status, IoU per class, seconds (rewritten after every item)
     DIR/failures.jsonl item, error line (failures of the latest run)
+    DIR/.lock          flock held by the running driver: one driver per DIR
 
 Who writes what: the driver reads each item's input files and sends their *bytes* to a
 worker (a local process or a Ray task, possibly on another machine); the worker fits in a
@@ -528,6 +529,8 @@ def run_batch(items: list[BatchItem], out: str | Path, job: FitJob = FitJob(), w
         raise
     todo = [it for it in items if it.name not in writer.skipped]
     threads = max(1, cores() // workers)
+    if workers > cores() and not ray:
+        logger.warning("%d workers on %d cores: each gets 1 thread, the cores are oversubscribed", workers, cores())
     ok = []
     bar = tqdm(total=len(todo), desc="batch", unit="item", disable=not show_progress, dynamic_ncols=True)
 
@@ -599,8 +602,9 @@ def register(sub) -> None:
     p.add_argument("input", help="folder with one sub-folder per item (seg.png, photo.jpg|png, inst.png, "
                                  "keypoints.json, camera.json, item.json), or a .csv / .jsonl manifest")
     p.add_argument("--out", required=True, help="output folder (rerun with the same one to resume)")
-    p.add_argument("--workers", type=int, default=max(1, cores() // 2),
-                   help="local worker processes; torch / Dr.Jit threads per worker = cores // workers")
+    p.add_argument("--workers", type=int, default=min(4, cores()),
+                   help="local worker processes (torch / Dr.Jit threads each = cores // workers); with --ray, "
+                        "threads (CPUs) per task = cores // workers")
     p.add_argument("--ray", metavar="auto|ADDRESS", help="run items as Ray tasks: 'auto' starts a local cluster, "
                                                          "an address (host:port or ray://...) joins one")
     p.add_argument("--labels", default="cihp", choices=("cihp", "lip", "atr", "simple"), help="label convention")
