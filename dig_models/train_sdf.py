@@ -19,8 +19,10 @@ variant                samples                 λ_grad
 
 (``no-proc`` is the "w/o proc" mesh of the deform-sdf table.)
 
-Adam, lr 5e-4 for the network (the paper's); the latents use 1e-3 (auto-decoders converge
-faster with a higher code lr, DeepSDF). Both decay by half at 60 % and 85 % of the run.
+Adam, lr 5e-4 for the network (the paper's); the latents use 1e-2 by default: with the few
+hundred steps a shared 2-core CPU affords, codes at 1e-3 barely leave their N(0, 0.01²) start
+and every garment of a class decodes to the same average shape (measured: shorts decoded with
+trouser legs after 300 steps). Both decay by half at 60 % and 85 % of the run.
 Checkpoints (network, latents, optimiser, RNG, step) are written atomically every
 ``checkpoint_seconds`` into the run folder; ``--resume`` continues from one.
 
@@ -55,7 +57,7 @@ class SdfTrainConfig:
         steps: optimiser steps. (Default: 3000)
         garments_per_batch: (Default: 4)
         volume_points, surface_points: samples per garment per step. (Default: 2048, 1024)
-        lr, latent_lr: Adam learning rates of the network and of the codes. (Default: 5e-4, 1e-3)
+        lr, latent_lr: Adam learning rates of the network and of the codes. (Default: 5e-4, 1e-2)
         lambda_reg: weight of ‖z‖². (Default: 1e-3)
         seed: (Default: 0)
         checkpoint_seconds: (Default: 120)
@@ -71,7 +73,7 @@ class SdfTrainConfig:
     volume_points: int = 2048
     surface_points: int = 1024
     lr: float = 5e-4
-    latent_lr: float = 1e-3
+    latent_lr: float = 1e-2
     lambda_reg: float = 1e-3
     seed: int = 0
     checkpoint_seconds: float = 120.0
@@ -272,6 +274,7 @@ def register_train(tsub) -> None:
     p.add_argument("--width", type=int, default=SdfTrainConfig.width)
     p.add_argument("--steps", type=int, default=SdfTrainConfig.steps)
     p.add_argument("--batch-garments", type=int, default=SdfTrainConfig.garments_per_batch)
+    p.add_argument("--latent-lr", type=float, default=SdfTrainConfig.latent_lr, help="Adam lr of the codes (default 1e-2)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the CPU is shared)")
     p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
@@ -285,12 +288,13 @@ def run_train_sdf(args) -> int:
 
     torch.set_num_threads(max(1, args.threads))
     cfg = SdfTrainConfig(garment_class=args.garment, variant=args.variant, width=args.width, steps=args.steps,
-                         garments_per_batch=args.batch_garments, seed=args.seed)
+                         garments_per_batch=args.batch_garments, seed=args.seed, latent_lr=args.latent_lr)
     run_dir = Path(args.run_dir or f"runs/sdf_{args.garment}_{args.variant}")
     out = Path(args.out) if args.out else (SHIPPED_DIR / f"{args.garment}_sdf.safetensors" if args.variant == "full"
                                            else run_dir / f"{args.garment}_sdf.safetensors")
     cmd = " ".join(["dig", "train", "sdf", "--garment", args.garment, "--variant", args.variant, "--width",
-                    str(args.width), "--steps", str(args.steps), "--seed", str(args.seed), "--data", str(args.data)])
+                    str(args.width), "--steps", str(args.steps), "--batch-garments", str(args.batch_garments), "--latent-lr",
+                    str(args.latent_lr), "--seed", str(args.seed), "--data", str(args.data)])
     s = train_sdf(cfg, args.data, run_dir, out, resume=args.resume, command=cmd, time_limit=args.time_limit)
     print(f"{out}: SDF of {s['garments']} {args.garment} garments, {s['steps']} steps in {s['seconds']:.0f} s, "
           f"final loss {s['final'].get('loss', float('nan')):.4f}")
