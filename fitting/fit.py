@@ -67,6 +67,10 @@ class FitConfig:
         mc_resolution: marching-cubes grid of the garments. (Default: 129)
         reextract_every: iterations between garment re-extractions. (Default: 5)
         top_k: sparse w(x) entries kept per garment vertex. (Default: 32)
+        max_garment_faces: garment meshes are decimated (quadric, fast-simplification) to
+            at most this many faces while fitting — the shell of a pair of trousers has ~65k
+            faces at 129³, and render, backward and SDF costs grow with it; the final
+            extraction written out is not decimated. (Default: 12000)
         optimise_body: False keeps the initial body fixed and fits the garments only
             (all iterations go to the garment stage). (Default: True)
         seed: render-noise seed. (Default: 0)
@@ -89,6 +93,7 @@ class FitConfig:
     mc_resolution: int = 129
     reextract_every: int = 5
     top_k: int = 32
+    max_garment_faces: int = 12000
     optimise_body: bool = True
     seed: int = 0
 
@@ -226,10 +231,17 @@ class Fitter:
         self._class_weights = torch.ones(3)
 
     # ---------------------------------------------------------------- garments
-    def _extract(self, g: GarmentState) -> None:
-        """Marching cubes of f(·, z) and the per-vertex caches."""
+    def _extract(self, g: GarmentState, decimate: bool = True) -> None:
+        """Marching cubes of f(·, z) (decimated unless ``decimate`` is False) and the per-vertex caches."""
         t = time.perf_counter()
         mesh = g.model.canonical_mesh(g.z, self.meshing)
+        nf = mesh.faces.shape[0]
+        if decimate and nf > self.config.max_garment_faces:
+            import fast_simplification
+
+            v, f = fast_simplification.simplify(mesh.vertices.numpy(), mesh.faces.numpy().astype(np.int32),
+                                                target_reduction=1.0 - self.config.max_garment_faces / nf)
+            mesh = type(mesh)(torch.from_numpy(v.astype(np.float32)), torch.from_numpy(f.astype(np.int64)), mesh.evaluated)
         self.timing["marching_cubes"] += time.perf_counter() - t
         if mesh.vertices.shape[0] == 0:
             g.vertices, g.faces, g.inputs = None, None, None
@@ -295,7 +307,8 @@ class Fitter:
         s = torch.exp(self.params.log_focal)
         return torch.cat([v[..., :2] * s, v[..., 2:]], dim=-1)
 
-    def render_all(self, stage: str, it: int):
+    def render_all(self, stage: str, it: int, render: bool = True):
+        """Pose body and garments; render their differentiable masks unless ``render`` is False."""
         p = self.params
         t = time.perf_counter()
         out = self.body(p.betas, p.pose, p.transl)
@@ -311,6 +324,8 @@ class Fitter:
                           g.model.skinning.pose_displacement if g.model.skinning is not None else None)[0]
                 posed[name] = v
                 meshes.append(MeshInput(self._to_camera(v), g.faces, LABEL_OF[name]))
+        if not render:
+            return out, posed, None
         t = time.perf_counter()
         renderer = self.renderer if stage == "garments" or stage == "final" else self.coarse_renderer
         masks = renderer.render(meshes, seed=self.config.seed * 100003 + it)
@@ -399,8 +414,8 @@ class Fitter:
         p = self.params
         if self.garments:
             for g in self.garments.values():
-                self._extract(g)
-        out, posed, _ = self.render_all("final", 10 ** 6)
+                self._extract(g, decimate=False)
+        out, posed, _ = self.render_all("final", 10 ** 6, render=False)
         masks = self.renderer.render_target(
             [MeshInput(self._to_camera(out.vertices[0]), self.body.faces, 0)]
             + [MeshInput(self._to_camera(v), self.garments[k].faces, LABEL_OF[k]) for k, v in posed.items()], spp=32)
