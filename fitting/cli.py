@@ -23,7 +23,6 @@ COMMAND_MODULES = (
     "fitting.batch",
     "dig_models.eval_models",
     "fitting.eval_synthetic",
-    "fitting.synthetic",
 )
 
 

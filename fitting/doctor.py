@@ -5,8 +5,6 @@ import os
 import time
 from pathlib import Path
 
-import torch
-
 
 def installed_weights() -> list[str]:
     """Names of the weight files shipped in ``dig_models/weights``."""
@@ -18,6 +16,8 @@ def installed_weights() -> list[str]:
 
 def timed_test_render(size: int = 64, repeats: int = 3) -> tuple[float, float, float]:
     """Render an Anny body at ``size``² with gradients; returns (first, median, |grad|) seconds."""
+    import torch
+
     from dig_models.body import load_body_model
     from fitting.camera import Camera
     from fitting.render import MaskRenderer, MeshInput, soft_iou_loss
@@ -43,6 +43,8 @@ def timed_test_render(size: int = 64, repeats: int = 3) -> tuple[float, float, f
 
 def run_doctor(out=print) -> int:
     """Print the report; returns the exit code (0 when a differentiable render worked)."""
+    import torch
+
     from fitting.backend import init_mitsuba
 
     info = init_mitsuba("auto")

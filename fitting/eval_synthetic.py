@@ -20,7 +20,6 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import torch
 
 VARIANTS = ("ours", "ours_gt_body", "baseline")
 
@@ -77,6 +76,7 @@ def evaluate_fit(out_dir: Path, truth: dict, garment: str, body) -> dict:
 
 
 def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resolution: int) -> dict:
+    import torch
     from tqdm import tqdm
 
     from data.formats.sequence import load_sequence
@@ -182,7 +182,24 @@ def _cmd(args) -> int:
 
 
 def register(sub) -> None:
-    """Add ``dig eval-synthetic`` to the CLI."""
+    """Add ``dig eval-synthetic`` and ``dig render-example`` to the CLI."""
+    e = sub.add_parser("render-example", help="render a draped dataset frame as a `dig fit` input (seg.png, camera, keypoints)")
+    e.add_argument("--data", default="datasets/dig_default")
+    e.add_argument("--sequence", required=True, help="sequence id in the dataset")
+    e.add_argument("--frame", type=int, default=-1)
+    e.add_argument("--out", required=True)
+    e.add_argument("--resolution", type=int, default=256)
+    e.add_argument("--add-garment", help="a sequence of the other garment class to put on the same body")
+
+    def render_example(args):
+        from fitting.synthetic import make_example
+
+        make_example(args.data, args.sequence, args.frame, args.out, args.resolution, add_garment=args.add_garment)
+        print(f"dig render-example: wrote {args.out}/seg.png, camera.json, keypoints.json, truth.npz")
+        return 0
+
+    e.set_defaults(func=render_example)
+
     p = sub.add_parser("eval-synthetic", help="fit rendered held-out garments; CD/NC/IR/MVE vs a baseline")
     p.add_argument("--n", type=int, default=20, help="number of rendered frames")
     p.add_argument("--out", required=True, help="output folder (resumable)")

@@ -171,20 +171,3 @@ def make_example(data: str | Path, sequence: str, frame: int, out: str | Path, r
         indent=2))
     return fr
 
-
-def register(sub) -> None:
-    """Add ``dig render-example`` to the CLI."""
-    p = sub.add_parser("render-example", help="render a draped dataset frame as a `dig fit` input (seg.png, camera, keypoints)")
-    p.add_argument("--data", default="datasets/dig_default")
-    p.add_argument("--sequence", required=True, help="sequence id in the dataset")
-    p.add_argument("--frame", type=int, default=-1)
-    p.add_argument("--out", required=True)
-    p.add_argument("--resolution", type=int, default=256)
-    p.add_argument("--add-garment", help="a sequence of the other garment class to put on the same body")
-
-    def run(args):
-        make_example(args.data, args.sequence, args.frame, args.out, args.resolution, add_garment=args.add_garment)
-        print(f"dig render-example: wrote {args.out}/seg.png, camera.json, keypoints.json, truth.npz")
-        return 0
-
-    p.set_defaults(func=run)
