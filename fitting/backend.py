@@ -113,6 +113,9 @@ def init_mitsuba(device: str = "auto") -> BackendInfo:
 
     variant = "cuda_ad_rgb" if want == "cuda" else "llvm_ad_rgb"
     mi.set_variant(variant)
+    # Mitsuba warns once per render about non-manifold vertices of decimated or marching-cubes
+    # garments (harmless for silhouette sampling) and prints the whole mesh each time
+    mi.set_log_level(mi.LogLevel.Error)
     info = BackendInfo(variant=variant, device=want, libllvm=libllvm)
     _STATE["info"] = info
     logger.info("Mitsuba %s (%s)", variant, libllvm or "CUDA")
