@@ -21,7 +21,7 @@ COMMAND_MODULES = (
     "data.commands",
     "fitting.fit_command",
     "fitting.batch",
-    "dig_models.eval_models",
+    "dig_models.eval_commands",
     "fitting.eval_synthetic",
 )
 

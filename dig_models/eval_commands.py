@@ -1,0 +1,27 @@
+"""`dig eval models`: registration only; the evaluation (torch and all) is imported when it runs,
+so building the `dig` parser stays fast."""
+from __future__ import annotations
+
+
+def _run(args) -> int:
+    from dig_models.eval_models import run_eval_models
+
+    return run_eval_models(args)
+
+
+def register(sub) -> None:
+    """Add ``dig eval models`` to the CLI."""
+    p = sub.add_parser("eval", help="evaluate trained models (the paper's tables)")
+    esub = p.add_subparsers(dest="evaluation", metavar="WHAT")
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+    m = esub.add_parser("models", help="garment reconstruction / deformation tables (markdown + JSON)")
+    m.add_argument("--data", default="datasets/dig_default", help="preprocessed dataset (default datasets/dig_default)")
+    m.add_argument("--weights", default=None, help="folder of {class}_sdf/_skinning files (default: shipped)")
+    m.add_argument("--runs", default="runs", help="run folders of the ablation models (default runs)")
+    m.add_argument("--out", default=None, help="write eval_models.md and eval_models.json here")
+    m.add_argument("--garment", default="upper,lower", help="classes, comma-separated (default upper,lower)")
+    m.add_argument("--resolution", type=int, default=129, help="marching-cubes grid (default 129)")
+    m.add_argument("--max-garments", type=int, default=0, help="at most this many garments per table (0 = all)")
+    m.add_argument("--max-frames", type=int, default=0, help="at most this many frames per sequence (0 = all)")
+    m.add_argument("--body", default="anny", help="body model spec (default anny)")
+    m.set_defaults(func=_run)
