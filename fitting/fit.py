@@ -160,8 +160,7 @@ def default_camera(width: int, height: int) -> Camera:
     return Camera(f, f, width / 2, height / 2, width, height)
 
 
-def initial_body(body: BodyModel, target: torch.Tensor, camera: Camera, init: dict | None = None,
-                 keypoints: Keypoints | None = None) -> BodyParams:
+def initial_body(body: BodyModel, target: torch.Tensor, camera: Camera, init: dict | None = None) -> BodyParams:
     """Upright and facing the camera, placed and sized from the person's bounding box
     (or ``init`` values where given): depth = f · 1.7 m / box height."""
     person = target.sum(-1) > 0.5
@@ -214,7 +213,7 @@ class Fitter:
         self.coarse_renderer = MaskRenderer(self.coarse_camera, num_classes=3, spp=config.spp, device=device)
         self.coarse_target = torch.nn.functional.interpolate(target.permute(2, 0, 1)[None], size=(lh, lw),
                                                              mode="area")[0].permute(1, 2, 0).contiguous()
-        self.params = initial_body(body, target, camera, init, keypoints)
+        self.params = initial_body(body, target, camera, init)
         self.garments = {g: GarmentState(m, m.mean_latent.clone()) for g, m in garments.items()}
         self.meshing = MeshingConfig(config.mc_resolution, 17 if (config.mc_resolution - 1) % 16 == 0 else config.mc_resolution)
         self.history: list[dict[str, float]] = []
@@ -227,8 +226,6 @@ class Fitter:
             self._kp_index = torch.tensor([body.joint_index(j) for j in keypoints.joints])
             self._kp_xy = torch.as_tensor(keypoints.xy, dtype=torch.float32)
             self._kp_conf = torch.as_tensor(keypoints.confidence, dtype=torch.float32)
-        # classes present in the target weigh in the IoU; absent ones are ignored by soft_iou_loss
-        self._class_weights = torch.ones(3)
 
     # ---------------------------------------------------------------- garments
     def _extract(self, g: GarmentState, decimate: bool = True) -> None:
@@ -337,7 +334,7 @@ class Fitter:
         terms = {}
         target = self.target if stage == "garments" else self.coarse_target
         if stage == "garments" or not self.garments:
-            terms["iou"] = soft_iou_loss(masks, target, self._class_weights)
+            terms["iou"] = soft_iou_loss(masks, target)  # classes absent from both are ignored
         # before the garments are fitted, the body alone explains the whole person silhouette
         person_pred = 1.0 - torch.prod(1.0 - masks, dim=-1, keepdim=True)
         person_tgt = target.amax(-1, keepdim=True)
@@ -363,8 +360,8 @@ class Fitter:
         if not c.optimise_body:
             return torch.optim.Adam([{"params": [g.z for g in self.garments.values()], "lr": c.lr_latent}])
         groups = [{"params": [p.transl], "lr": c.lr_transl}]
-        rot_root = p.pose  # the whole pose tensor; joints other than the root are masked below in `global`
-        groups.append({"params": [rot_root], "lr": c.lr_pose})
+        # the whole pose; in the `global` stage run() zeroes the gradient of all joints but the root
+        groups.append({"params": [p.pose], "lr": c.lr_pose})
         if self.optimise_focal:
             groups.append({"params": [p.log_focal], "lr": c.lr_focal})
         if stage in ("body", "garments"):

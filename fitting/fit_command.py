@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
-import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -133,6 +131,8 @@ def _cmd_fit(args) -> int:
         if args.iters < 1:
             raise ValueError(f"--iters must be >= 1, got {args.iters}")
         cfg = replace(cfg, iters=args.iters)
+    if args.resolution < 16:
+        raise ValueError(f"--resolution must be >= 16 pixels, got {args.resolution}")
     cfg = replace(cfg, seed=args.seed, resolution=args.resolution)
     result = run_fit(inputs, args.out, cfg, args.body, args.device, args.weights, args.skinning)
     ious = ", ".join(f"{k} {v:.3f}" for k, v in result.iou.items())

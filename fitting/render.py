@@ -84,7 +84,15 @@ class MaskRenderer:
         loss.backward()                        # gradients in v_body, v_shirt
     """
 
+    # max_depth 1: emission seen directly, no emitter sampling (the BSDF is black);
+    # sppc 0: constant emission has no interior derivative; sppi 0: no indirect silhouettes.
+    # Only the primary-visibility (silhouette) term remains. benchmarks/render.py --compare
+    # times it against DIRECT_PROJECTIVE, the set-up DESIGN.md recorded.
+    INTEGRATOR = {"type": "prb_projective", "max_depth": 1, "sppc": 0, "sppi": 0}
+    DIRECT_PROJECTIVE = {"type": "direct_projective", "sppi": 0}
+
     def __init__(self, camera: Camera, num_classes: int = 3, spp: int = 4, device: str = "auto"):
+        self.integrator = dict(self.INTEGRATOR)
         if not isinstance(camera, Camera):
             raise TypeError(f"camera must be a fitting.camera.Camera, got {type(camera).__name__}")
         if num_classes < 1:
@@ -109,10 +117,7 @@ class MaskRenderer:
         fov_y = math.degrees(2.0 * math.atan(0.5 * cam.height / cam.fy))
         scene = {
             "type": "scene",
-            # max_depth 1: emission seen directly, no emitter sampling (the BSDF is black);
-            # sppc 0: constant emission has no interior derivative; sppi 0: no indirect
-            # silhouettes. Only the primary-visibility (silhouette) term remains.
-            "integrator": {"type": "prb_projective", "max_depth": 1, "sppc": 0, "sppi": 0},
+            "integrator": dict(self.integrator),
             "sensor": {
                 "type": "perspective",
                 "fov_axis": "y",
