@@ -8,8 +8,9 @@ contact ke = 1e4, μ = 0.3. The body-as-particles set-up (VBD self contact) is 1
 A sequence is: ``settle_frames`` frames during which the body goes from the canonical mean body
 (β = 0, θ = 0, where the garment was made) to the target shape β and the first pose of the motion,
 then one recorded frame per motion pose. Each recorded frame is checked; frames where the solver
-blew up (NaN, an edge stretched beyond ``max_stretch``) or where more than ``max_inside`` of the
-garment vertices are inside the posed body are dropped and counted by reason.
+blew up (NaN, an edge stretched beyond ``max_stretch``), where more than ``max_inside`` of the
+garment vertices are inside the posed body, or where a vertex is farther than ``max_distance``
+from it are dropped and counted by reason.
 """
 from __future__ import annotations
 
@@ -39,6 +40,8 @@ class DrapeConfig:
             cloth pinched where the posed body touches itself) is kept, and recorded in the stats:
             it is what the interpenetration-aware pre-processing removes.
         inside_depth: depth (m) beyond which a vertex inside the body counts for ``max_inside``.
+        max_distance: a frame with any garment vertex farther than this (m) from the body surface
+            is dropped ('far'): cloth that exploded without NaNs or over-stretched edges.
         collide_every_substep: re-detect contacts before each substep (else once per frame); cloth
             that moves more than the contact gap within a frame otherwise passes into the body.
     """
@@ -61,6 +64,7 @@ class DrapeConfig:
     max_stretch: float = 4.0
     max_inside: float = 0.05
     inside_depth: float = 0.01
+    max_distance: float = 0.3
     collide_every_substep: bool = True
 
 
@@ -72,7 +76,7 @@ class DrapeResult:
         garment_vertices: (T, N, 3) float32 kept frames, template topology.
         betas: (T, B); pose: (T, J, 3); transl: (T, 3) — the body of each kept frame.
         frame_index: (T,) index of each kept frame in the requested motion.
-        dropped: reason → count ('blowup', 'inside').
+        dropped: reason → count ('blowup', 'inside', 'far').
         inside_fraction: (T,) fraction of garment vertices inside the body, per kept frame.
         deep_inside_fraction: (T,) fraction deeper than ``DrapeConfig.inside_depth``, per kept frame.
         seconds_per_frame: wall time per simulated frame (settle frames included).
@@ -221,7 +225,7 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
     edges, rest_len = edges[free], rest_len[free]
     query = MeshQuery(rest, faces_b)
     kept, kept_idx, inside_frac, deep_frac = [], [], [], []
-    dropped = {"blowup": 0, "inside": 0}
+    dropped = {"blowup": 0, "inside": 0, "far": 0}
     good_q = s0.particle_q.numpy().copy()
     wm = body_mesh.mesh  # the warp mesh the collision pipeline reads
     t0 = time.perf_counter()
@@ -263,6 +267,8 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
                 deep = float((inside & (c.distance > cfg.inside_depth)).mean())
                 if deep > cfg.max_inside:
                     dropped["inside"] += 1
+                elif float(c.distance.max()) > cfg.max_distance:
+                    dropped["far"] += 1
                 else:
                     kept.append(q.astype(np.float32))
                     kept_idx.append(rec)

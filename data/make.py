@@ -188,6 +188,10 @@ def make_dataset(out: str | Path = DEFAULT_OUT, cfg: MakeConfig = CONFIGS["defau
     cfg_path = out / "config.json"
     if cfg_path.is_file():
         old = json.loads(cfg_path.read_text())
+        # settings added after a folder was started are read at their defaults, so it can resume
+        for part, new in config.items():
+            for k, v in new.items():
+                old.setdefault(part, {}).setdefault(k, v)
         if old != json.loads(json.dumps(config)):
             raise ValueError(f"{cfg_path}: the folder holds a dataset made with another config; "
                              f"use another --out or delete the folder")
