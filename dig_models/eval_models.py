@@ -135,8 +135,9 @@ def _drape(method, body, points: torch.Tensor, fr: dict, b: int):
 
 
 def deform_table(garment_class: str, seqs: list[dict], split: str, methods: dict, body, max_frames: int,
-                 progress: bool) -> dict:
-    """{method: {'ED', 'NC', 'IR', 'frames'}}: ground-truth templates draped on the split's frames."""
+                 progress: bool, ground_truth: bool = False) -> dict:
+    """{method: {'ED', 'NC', 'IR', 'frames'}}: ground-truth templates draped on the split's frames;
+    ``ground_truth`` adds a row with the simulated garments' own IR."""
     from tqdm import tqdm
 
     from data.mesh_queries import MeshQuery, interpenetration_ratio
@@ -163,6 +164,10 @@ def deform_table(garment_class: str, seqs: list[dict], split: str, methods: dict
                 rows[name].append({"ED": euclidean_distance(posed, gt),
                                    "NC": normal_consistency(posed, faces, gt, faces, NC_SAMPLES),
                                    "IR": interpenetration_ratio(posed, faces, bq)})
+            # the simulated garment's own IR: the floor a method that reproduces it exactly reaches
+            if ground_truth:
+                rows.setdefault("simulation (ground truth)", []).append(
+                    {"ED": 0.0, "NC": 100.0, "IR": interpenetration_ratio(gt, faces, bq)})
         del prepared
     return {m: {**_mean(r), "frames": len(r)} for m, r in rows.items() if r}
 
@@ -273,9 +278,9 @@ def evaluate(data_dir: Path, weights: Path, runs: Path, classes: list[str], body
             hard, tab["deform_hard_missing"] = [], str(e)
         methods = {"SMPLicit-style (closest vertex)": "baseline", "ours": ours}
         if easy:
-            tab["deform_easy"] = deform_table(cls, easy, "easy", methods, body, max_frames, progress)
+            tab["deform_easy"] = deform_table(cls, easy, "easy", methods, body, max_frames, progress, True)
         if hard:
-            tab["deform_hard"] = deform_table(cls, hard, "hard", methods, body, max_frames, progress)
+            tab["deform_hard"] = deform_table(cls, hard, "hard", methods, body, max_frames, progress, True)
         tab["deform_sdf"] = deform_sdf_table(cls, data_dir, weights, runs, ours, body, resolution, max_garments,
                                              max_frames, progress)
         abl = runs / f"deform_{cls}_ablation" / f"{cls}_skinning.safetensors"

@@ -66,6 +66,8 @@ def test_eval_models_prints_every_table(setup, anny_body, capsys):
     assert set(t["deform_sdf"]) == {"SMPLicit-style w/o proc", "SMPLicit-style w/ proc", "ours w/o proc", "ours w/ proc"}
     assert len(t["order"]) == 2
     for table in ("deform_easy", "deform_hard"):
+        gt = t[table].pop("simulation (ground truth)")
+        assert gt["ED"] == 0 and 0 <= gt["IR"] <= 100
         for row in t[table].values():
             assert 0 <= row["IR"] <= 100 and 0 < row["NC"] <= 100 and row["ED"] > 0
     # known answer: the baseline reproduces the frames up to the ripple the dataset added
