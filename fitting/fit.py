@@ -152,6 +152,7 @@ class FitResult:
     iou: dict[str, float]
     history: list[dict[str, float]] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
+    interpenetration: dict[str, float] = field(default_factory=dict)  # IR (%) per garment vs the fitted body
 
 
 def default_camera(width: int, height: int) -> Camera:
@@ -422,9 +423,15 @@ class Fitter:
         s = float(torch.exp(p.log_focal))
         fitted_camera = Camera(cam.fx * s, cam.fy * s, cam.cx, cam.cy, cam.width, cam.height)
         detached = BodyParams(*(t.detach().clone() for t in (p.betas, p.pose, p.transl, p.log_focal)))
+        ir = {}
+        if posed:
+            from dig_models.metrics import interpenetration_ratio
+
+            ir = {k: interpenetration_ratio(v, self.garments[k].faces, out.vertices[0], self.body.faces)
+                  for k, v in posed.items()}
         self.seconds.update({f"{k}_s": v for k, v in self.timing.items()})
         return FitResult(detached, self.garments, out.vertices[0].detach(), {k: v.detach() for k, v in posed.items()},
-                         fitted_camera, masks, self.target, ious, self.history, dict(self.seconds))
+                         fitted_camera, masks, self.target, ious, self.history, dict(self.seconds), ir)
 
 
 def resize_labels(labels: np.ndarray, max_side: int) -> np.ndarray:

@@ -126,6 +126,7 @@ def write_outputs(out_dir: str | Path, result: FitResult, body_model_name: str, 
         report = {
             "iou": result.iou,
             "mean_iou": float(np.mean(list(result.iou.values()))) if result.iou else None,
+            "interpenetration_pct": result.interpenetration,
             "iterations": len(result.history),
             "seconds": result.seconds,
             "final_losses": {k: v for k, v in result.history[-1].items()} if result.history else {},
