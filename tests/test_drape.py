@@ -61,6 +61,17 @@ def test_tiny_drape_keeps_stretch_and_ends_outside(body):
     assert q[:, 1].max() > v[:, 1].max() - 0.05
 
 
+def test_cloth_far_from_the_body_is_dropped(body):
+    # a tank top hangs centimetres off the body: with a 1 mm limit every frame counts as 'far'
+    torch.set_num_threads(1)
+    v, f = G.make_garment(G.sample_params("tank", 1))
+    poses = D.procedural_motion(2, 1, list(body.joint_names), amplitude=0.3)
+    cfg = dataclasses.replace(D.DrapeConfig(), settle_frames=2, max_distance=0.001)
+    res = D.drape_sequence(v, f, body, torch.zeros(6), poses, cfg)
+    assert res.dropped == {"blowup": 0, "inside": 0, "far": 2} and len(res.frame_index) == 0
+    assert res.garment_vertices.shape == (0, len(v), 3)
+
+
 def test_belt_vertices_follow_the_body(body):
     params = G.sample_params("shorts", 2)
     v, f = G.make_garment(params)
