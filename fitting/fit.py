@@ -96,6 +96,15 @@ class FitConfig:
     max_garment_faces: int = 12000
     optimise_body: bool = True
     seed: int = 0
+    garment_spp: int = 4
+    garment_resolution: int = 0
+    fine_iters: int = 0
+    fit_mc_resolution: int = 0
+    w_interpenetration: float = 0.0
+    interpenetration_margin: float = 0.005
+    interpenetration_body_grad: bool = True
+    lazy_sdf: bool = True
+    torch_threads: int = 1
 
     def stage_iters(self, with_garments: bool = True) -> list[int]:
         """Iterations of each stage; without garments the last stage's share goes to ``body``."""
@@ -108,6 +117,54 @@ class FitConfig:
         last = 2 if with_garments else 1
         n[last] = max(0, self.iters - sum(n[:last]))
         return n
+
+
+class _LazySurface(torch.autograd.Function):
+    """x̃ = x − n (f(x, z) − stopgrad f(x, z)) with f evaluated in the backward pass only,
+    and only at the vertices whose incoming gradient is non-zero.
+
+    The value of x̃ is x, so the forward pass needs no SDF evaluation. The mask loss's
+    gradient reaches only the vertices of sampled silhouette edges (projective sampling),
+    a small fraction of a garment's vertices, so the backward pass evaluates f and ∂f/∂z
+    there only; the result is the gradient of :func:`dig_models.meshing.differentiable_surface`.
+    """
+
+    @staticmethod
+    def forward(ctx, z, x, n, sdf, timing):
+        ctx.sdf, ctx.timing = sdf, timing
+        ctx.save_for_backward(z, x, n)
+        return x.clone()
+
+    @staticmethod
+    def backward(ctx, grad):
+        t = time.perf_counter()
+        z, x, n = ctx.saved_tensors
+        df = -(grad * n).sum(-1)  # ∂L/∂f at each vertex
+        keep = df != 0
+        gz = torch.zeros_like(z)
+        if bool(keep.any()):
+            with torch.enable_grad():
+                zz = z.detach().requires_grad_(True)
+                f = ctx.sdf(x[keep], zz)
+                (gz,) = torch.autograd.grad(f, zz, grad_outputs=df[keep])
+        if ctx.timing is not None:
+            ctx.timing["sdf"] = ctx.timing.get("sdf", 0.0) + time.perf_counter() - t
+            ctx.timing["sdf_points"] = ctx.timing.get("sdf_points", 0) + int(keep.sum())
+        ctx.sdf = ctx.timing = None
+        return gz, None, None, None, None
+
+
+def lazy_surface(sdf, x: torch.Tensor, z: torch.Tensor, normals: torch.Tensor,
+                 timing: dict | None = None) -> torch.Tensor:
+    """(V, 3) vertices equal to ``x`` carrying ∂x/∂z = −n ∂f/∂z, f evaluated lazily (see :class:`_LazySurface`).
+
+    Args:
+        sdf: f(x, z); x: (V, 3) surface points (normalised space); z: (D,) latent;
+        normals: (V, 3) ∇f at x (normalised here).
+        timing: optional dict; the backward pass adds its seconds to ``timing['sdf']`` and
+            the number of points it evaluated to ``timing['sdf_points']``.
+    """
+    return _LazySurface.apply(z, x.detach(), torch.nn.functional.normalize(normals.detach(), dim=-1), sdf, timing)
 
 
 @dataclass
@@ -209,18 +266,24 @@ class Fitter:
         # coarse-to-fine: the global and body stages render at half resolution (4× fewer
         # pixels; the silhouette gradients there are about placing limbs, not details)
         h, w = target.shape[:2]
-        lw, lh = max(16, w // 2), max(16, h // 2)
-        self.coarse_camera = camera.resized(lw, lh)
-        self.coarse_renderer = MaskRenderer(self.coarse_camera, num_classes=3, spp=config.spp, device=device)
-        self.coarse_target = torch.nn.functional.interpolate(target.permute(2, 0, 1)[None], size=(lh, lw),
-                                                             mode="area")[0].permute(1, 2, 0).contiguous()
+        self.coarse_camera, self.coarse_renderer, self.coarse_target = self._level(max(16, w // 2), max(16, h // 2),
+                                                                                   config.spp, device)
+        # the garment stage: garment_resolution (longest side) and garment_spp, and the
+        # last fine_iters iterations at full resolution
+        gr = config.garment_resolution or max(h, w)
+        gw, gh = max(16, round(w * gr / max(h, w))), max(16, round(h * gr / max(h, w)))
+        self.garment_level = self._level(gw, gh, config.garment_spp, device)[1:]
+        self.fine_level = self._level(w, h, config.garment_spp, device)[1:] if config.fine_iters > 0 else self.garment_level
+        self._level_now = (self.renderer, self.target)
         self.params = initial_body(body, target, camera, init)
         self.garments = {g: GarmentState(m, m.mean_latent.clone()) for g, m in garments.items()}
-        self.meshing = MeshingConfig(config.mc_resolution, 17 if (config.mc_resolution - 1) % 16 == 0 else config.mc_resolution)
+        self.meshing = _meshing(config.mc_resolution)  # the final extraction
+        self.fit_meshing = _meshing(config.fit_mc_resolution or config.mc_resolution)  # re-extractions while fitting
+        self._body_query = None
         self.history: list[dict[str, float]] = []
         self.seconds: dict[str, float] = {}
         self.timing = {"marching_cubes": 0.0, "skinning_mlps": 0.0, "sdf": 0.0, "body": 0.0, "render": 0.0,
-                       "backward": 0.0}
+                       "backward": 0.0, "interp": 0.0}
         self.progress = progress
         self._kp_index = None
         if keypoints is not None:
@@ -228,11 +291,24 @@ class Fitter:
             self._kp_xy = torch.as_tensor(keypoints.xy, dtype=torch.float32)
             self._kp_conf = torch.as_tensor(keypoints.confidence, dtype=torch.float32)
 
+    def _level(self, w: int, h: int, spp: int, device: str):
+        """(camera, renderer, target) at w × h pixels; the full-resolution target is area-averaged."""
+        h0, w0 = self.target.shape[:2]
+        if (w, h) == (w0, h0):
+            cam, target = self.camera, self.target
+        else:
+            cam = self.camera.resized(w, h)
+            target = torch.nn.functional.interpolate(self.target.permute(2, 0, 1)[None], size=(h, w),
+                                                     mode="area")[0].permute(1, 2, 0).contiguous()
+        if (w, h) == (w0, h0) and spp == self.config.spp:
+            return cam, self.renderer, target
+        return cam, MaskRenderer(cam, num_classes=3, spp=spp, device=device), target
+
     # ---------------------------------------------------------------- garments
     def _extract(self, g: GarmentState, decimate: bool = True) -> None:
         """Marching cubes of f(·, z) (decimated unless ``decimate`` is False) and the per-vertex caches."""
         t = time.perf_counter()
-        mesh = g.model.canonical_mesh(g.z, self.meshing)
+        mesh = g.model.canonical_mesh(g.z, self.fit_meshing if decimate else self.meshing)
         nf = mesh.faces.shape[0]
         if decimate and nf > self.config.max_garment_faces:
             import fast_simplification
@@ -295,8 +371,10 @@ class Fitter:
             return g.vertices[None]
         t = time.perf_counter()
         xn = normalize(g.vertices, g.model.garment_class)
-        f = g.model.sdf(xn, g.z)
-        xs = differentiable_surface(xn, f, g.normals_n)
+        if self.config.lazy_sdf:
+            xs = lazy_surface(g.model.sdf, xn, g.z, g.normals_n, self.timing)
+        else:
+            xs = differentiable_surface(xn, g.model.sdf(xn, g.z), g.normals_n)
         self.timing["sdf"] += time.perf_counter() - t
         return denormalize(xs, g.model.garment_class)[None]
 
@@ -325,15 +403,42 @@ class Fitter:
         if not render:
             return out, posed, None
         t = time.perf_counter()
-        renderer = self.renderer if stage == "garments" or stage == "final" else self.coarse_renderer
+        renderer = self._level_now[0] if stage in ("garments", "final") else self.coarse_renderer
         masks = renderer.render(meshes, seed=self.config.seed * 100003 + it)
         self.timing["render"] += time.perf_counter() - t
         return out, posed, masks
 
-    def loss(self, stage: str, out, masks) -> tuple[torch.Tensor, dict[str, float]]:
+    def interpenetration(self, body_vertices: torch.Tensor, posed: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Mean over garment vertices of relu(margin − d)², d the signed distance to the posed
+        body (negative inside), in cm²: the closest body point and the inside/outside sign
+        (winding number, :class:`data.mesh_queries.MeshQuery`) are found without gradient,
+        then d = sign·‖x − p‖ is differentiable w.r.t. the garment vertex x and — with
+        ``interpenetration_body_grad`` — the body vertices spanning p."""
+        from data.mesh_queries import MeshQuery
+
+        t = time.perf_counter()
+        c = self.config
+        bv = body_vertices if c.interpenetration_body_grad else body_vertices.detach()
+        if self._body_query is None:
+            self._body_query = MeshQuery(bv.detach(), self.body.faces)
+        else:
+            self._body_query.update(bv.detach())
+        total = bv.new_zeros(())
+        for v in posed.values():
+            q = self._body_query.closest(v.detach(), max_dist=0.3, sign="winding")
+            found = torch.from_numpy(q.face >= 0)
+            face = torch.from_numpy(q.face).clamp_min(0)
+            p = (torch.from_numpy(q.bary)[..., None] * bv[self.body.faces[face]]).sum(1)
+            d = torch.from_numpy(q.sign) * ((v - p) ** 2).sum(-1).add(1e-12).sqrt()
+            pen = torch.relu(c.interpenetration_margin - d) * found
+            total = total + (100.0 * pen).pow(2).mean()
+        self.timing["interp"] += time.perf_counter() - t
+        return total
+
+    def loss(self, stage: str, out, masks, posed: dict | None = None) -> tuple[torch.Tensor, dict[str, float]]:
         c, p = self.config, self.params
         terms = {}
-        target = self.target if stage == "garments" else self.coarse_target
+        target = self._level_now[1] if stage == "garments" else self.coarse_target
         if stage == "garments" or not self.garments:
             terms["iou"] = soft_iou_loss(masks, target)  # classes absent from both are ignored
         # before the garments are fitted, the body alone explains the whole person silhouette
@@ -353,6 +458,8 @@ class Fitter:
         if stage == "garments":
             for g in self.garments.values():
                 terms[f"latent_{g.model.garment_class}"] = c.w_latent * ((g.z - g.model.mean_latent) ** 2).sum()
+            if c.w_interpenetration > 0 and posed:
+                terms["interpenetration"] = c.w_interpenetration * self.interpenetration(out.vertices[0], posed)
         total = sum(terms.values())
         return total, {k: float(v.detach()) for k, v in terms.items()}
 
@@ -372,6 +479,25 @@ class Fitter:
         return torch.optim.Adam(groups)
 
     def run(self) -> FitResult:
+        """The staged optimisation; torch runs on ``config.torch_threads`` threads meanwhile and
+        the models' weights are frozen (only β, θ, t, s and z receive gradients)."""
+        threads = torch.get_num_threads()
+        modules = [self.body, *(m for m in (self.pose_prior, self.shape_prior) if isinstance(m, torch.nn.Module))]
+        for g in self.garments.values():
+            modules += [g.model.sdf] + ([g.model.skinning] if g.model.skinning is not None else [])
+        frozen = [(q, q.requires_grad) for m in modules for q in m.parameters()]
+        try:
+            if self.config.torch_threads > 0:
+                torch.set_num_threads(self.config.torch_threads)
+            for q, _ in frozen:
+                q.requires_grad_(False)
+            return self._run()
+        finally:
+            torch.set_num_threads(threads)
+            for q, r in frozen:
+                q.requires_grad_(r)
+
+    def _run(self) -> FitResult:
         c = self.config
         for t in self.params.tensors().values():
             t.requires_grad_(True)
@@ -384,11 +510,13 @@ class Fitter:
             t_stage = time.perf_counter()
             opt = self._optimizer(stage)
             for i in range(n):
-                if stage == "garments" and i % c.reextract_every == 0:
-                    for g in self.garments.values():
-                        self._extract(g)
-                out, _, masks = self.render_all(stage, it_global)
-                total, terms = self.loss(stage, out, masks)
+                if stage == "garments":
+                    self._level_now = self.fine_level if i >= n - c.fine_iters else self.garment_level
+                    if i % c.reextract_every == 0:
+                        for g in self.garments.values():
+                            self._extract(g)
+                out, posed, masks = self.render_all(stage, it_global)
+                total, terms = self.loss(stage, out, masks, posed)
                 opt.zero_grad()
                 t = time.perf_counter()
                 total.backward()
@@ -405,6 +533,7 @@ class Fitter:
                     self.progress(stage, i, n, terms)
                 it_global += 1
             self.seconds[stage] = time.perf_counter() - t_stage
+        self._level_now = (self.renderer, self.target)
         return self._result()
 
     @torch.no_grad()
@@ -432,6 +561,10 @@ class Fitter:
         self.seconds.update({f"{k}_s": v for k, v in self.timing.items()})
         return FitResult(detached, self.garments, out.vertices[0].detach(), {k: v.detach() for k, v in posed.items()},
                          fitted_camera, masks, self.target, ious, self.history, dict(self.seconds), ir)
+
+
+def _meshing(resolution: int) -> MeshingConfig:
+    return MeshingConfig(resolution, 17 if (resolution - 1) % 16 == 0 else resolution)
 
 
 def resize_labels(labels: np.ndarray, max_side: int) -> np.ndarray:

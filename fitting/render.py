@@ -166,6 +166,7 @@ class MaskRenderer:
         self._scene = mi.load_dict(self._scene_dict(slots))
         self._params = mi.traverse(self._scene)
         self._slots = slots
+        self._slot_topology = ["unset"] * slots  # forces the first write of every slot
         logger.debug("mask scene built with %d mesh slots", slots)
 
     # --------------------------------------------------------------- wrapped
@@ -177,26 +178,30 @@ class MaskRenderer:
 
         @dr.wrap(source="torch", target="drjit")
         def render_drjit(vertices, faces, labels, spp, seed):
+            # faces[k] is None where slot k keeps the topology it has: writing faces makes
+            # Mitsuba rebuild the mesh's edge tables for silhouette sampling (~50 ms for the
+            # 27k-triangle body), so only changed topologies are written
             params = renderer._params
             cam = renderer.camera
             sx = cam.fx / cam.fy
             n = len(vertices)
             for k in range(renderer._slots):
                 key = f"mesh_{k}"
-                if k < n and faces[k].shape[0] > 0:
+                if k < n and vertices[k] is not None:
                     v = vertices[k]
                     if sx != 1.0:
                         v = v * mi.TensorXf([sx, 1.0, 1.0])  # exact for fx != fy, see module doc
                     params[f"{key}.vertex_positions"] = dr.ravel(v)
-                    params[f"{key}.faces"] = mi.UInt32(dr.ravel(faces[k]))
-                else:
+                    if faces[k] is not None:
+                        params[f"{key}.faces"] = mi.UInt32(dr.ravel(faces[k]))
+                elif faces[k] is not None:  # the slot becomes (or is first made) a hidden triangle
                     params[f"{key}.vertex_positions"] = mi.Float([c for p in _HIDDEN_TRIANGLE for c in p])
                     params[f"{key}.faces"] = mi.UInt32([0, 1, 2])
             images = []
             for p in range(renderer.num_passes):
                 for k in range(renderer._slots):
                     colour = [0.0, 0.0, 0.0]
-                    c = labels[k] - 3 * p if k < n else -1
+                    c = labels[k] - 3 * p if labels[k] >= 0 else -1
                     if 0 <= c < 3:
                         colour[c] = 1.0
                     params[f"mesh_{k}.emitter.radiance.value"] = mi.Color3f(*colour)
@@ -240,9 +245,22 @@ class MaskRenderer:
         device = meshes[0].vertices.device
         # the CUDA variant exchanges CUDA tensors with torch; the LLVM one CPU tensors
         rdev = "cuda" if self.info.device == "cuda" else "cpu"
-        verts = [m.vertices.to(rdev, torch.float32).contiguous() for m in meshes]
-        faces = [m.faces.to(rdev, torch.int32).contiguous() for m in meshes]
-        labels = [int(m.label) for m in meshes]
+        verts, faces, labels = [], [], []
+        for k in range(self._slots):
+            m = meshes[k] if k < len(meshes) else None
+            if m is not None and m.faces.shape[0] == 0:
+                m = None
+            verts.append(None if m is None else m.vertices.to(rdev, torch.float32).contiguous())
+            # topology key: the faces tensor itself (kept referenced, so never a recycled id)
+            # and its in-place version counter; None: a hidden slot
+            key = None if m is None else (m.faces, m.faces._version)
+            old = self._slot_topology[k]
+            same = (key is None and old is None) or (key is not None and isinstance(old, tuple)
+                                                       and old[0] is key[0] and old[1] == key[1])
+            faces.append(None if same else
+                         (m.faces.to(rdev, torch.int32).contiguous() if m is not None else torch.zeros(0, 3, dtype=torch.int32)))
+            self._slot_topology[k] = key
+            labels.append(int(m.label) if m is not None else -1)
         images = self._wrapped(verts, faces, labels, int(spp or self.spp), int(seed) * 4)
         out = torch.cat([im.to(device) for im in images], dim=-1)[..., : self.num_classes]
         return out.clamp(0.0, 1.0) if not out.requires_grad else out
