@@ -231,6 +231,25 @@ class Cloth3DGarment:
     gender: int
 
 
+def neutral_shape(vertices: np.ndarray, faces: np.ndarray, body_shaped: np.ndarray, body_mean: np.ndarray,
+                  smoothing: float = 0.2, iterations: int = 1) -> np.ndarray:
+    """A garment made on a body of shape β → the same garment on the mean body (the supplementary's
+    neutral-shape transform): minus the closest body vertex's shape displacement, then Laplacian
+    smoothing (λ = ``smoothing``, ``iterations`` passes; 0 disables).
+
+    Args:
+        vertices: (V, 3) garment on ``body_shaped``; faces (F, 3).
+        body_shaped, body_mean: (N, 3) the body's vertices with shape β and with the mean shape,
+            same pose.
+    """
+    v = np.asarray(vertices, np.float64)
+    vb = _closest_vertex(v, body_shaped)
+    v = v - (np.asarray(body_shaped, np.float64)[vb] - np.asarray(body_mean, np.float64)[vb])
+    if iterations > 0 and smoothing > 0:
+        v = laplacian_smooth(v, faces, smoothing, iterations)
+    return v
+
+
 def neutral_template(obj_vertices: np.ndarray, faces: np.ndarray, betas: np.ndarray, zrot: float, body,
                      smoothing: float = 0.2, iterations: int = 1) -> np.ndarray:
     """CLOTH3D's T-pose garment (OBJ coordinates) → the canonical template on the mean body.
@@ -254,10 +273,7 @@ def neutral_template(obj_vertices: np.ndarray, faces: np.ndarray, betas: np.ndar
         out = body(b, rest)
     rest_beta, rest_mean = out.vertices[0].double().numpy(), out.vertices[1].double().numpy()
     # 2. neutral shape: minus the closest body vertex's shape displacement, then smoothing
-    vb = _closest_vertex(v, rest_beta)
-    v = v - (rest_beta[vb] - rest_mean[vb])
-    if iterations > 0 and smoothing > 0:
-        v = laplacian_smooth(v, faces, smoothing, iterations)
+    v = neutral_shape(v, faces, rest_beta, rest_mean, smoothing, iterations)
     # 3. T-pose → canonical pose on the mean body: inverse LBS with the closest vertex's weights
     vb = _closest_vertex(v, rest_mean)
     g_inv = torch.linalg.inv(out.transforms[1].double())  # (J, 4, 4) rest → canonical

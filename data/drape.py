@@ -44,6 +44,12 @@ class DrapeConfig:
             is dropped ('far'): cloth that exploded without NaNs or over-stretched edges.
         collide_every_substep: re-detect contacts before each substep (else once per frame); cloth
             that moves more than the contact gap within a frame otherwise passes into the body.
+        carry: fraction of the body's own motion that carries the cloth each substep, before the
+            solver resolves gravity, stretch and contact: every cloth vertex is moved by the change
+            of its blended bone transform (weights of its 16 closest body vertices in the rest
+            pose). With 0 (pure contact coupling) VBD at these iteration counts is overdamped:
+            sleeves and trouser legs stay behind while the limb inside them moves out through the
+            cloth. (Default: 1.0)
     """
 
     fps: int = 30
@@ -66,6 +72,7 @@ class DrapeConfig:
     inside_depth: float = 0.01
     max_distance: float = 0.3
     collide_every_substep: bool = True
+    carry: float = 1.0
 
 
 @dataclass
@@ -129,24 +136,28 @@ def random_betas(seed: int, num_betas: int = 6, std: float = 0.8, clip: float = 
     return torch.from_numpy(np.clip(rng.normal(0.0, std, num_betas), -clip, clip).astype(np.float32))
 
 
-def _settle_schedule(betas: torch.Tensor, first_pose: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Body parameters for the settle frames: smooth-step from (0, 0) to (β, θ_first).
+def _settle_schedule(betas: torch.Tensor, first_pose: torch.Tensor, n: int,
+                     start_betas: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Body parameters for the settle frames: smooth-step from (β_start, 0) to (β, θ_first).
 
     Scaling an axis-angle vector from 0 is a geodesic from the identity, so this is a proper
     rotation interpolation for every joint.
     """
     s = torch.linspace(0, 1, n + 1)[1:]
     s = s * s * (3 - 2 * s)
-    return s[:, None] * betas[None], s[:, None, None] * first_pose[None]
+    b0 = torch.zeros_like(betas) if start_betas is None else start_betas.to(betas)
+    return b0[None] + s[:, None] * (betas - b0)[None], s[:, None, None] * first_pose[None]
 
 
 def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, body, betas: torch.Tensor,
                    poses: torch.Tensor, cfg: DrapeConfig = DrapeConfig(), progress=None,
-                   rest_vertices: np.ndarray | None = None, pinned: np.ndarray | None = None) -> DrapeResult:
+                   rest_vertices: np.ndarray | None = None, pinned: np.ndarray | None = None,
+                   start_betas: torch.Tensor | None = None) -> DrapeResult:
     """Drape a canonical garment while the body changes shape, then moves through ``poses``.
 
     Args:
-        template_vertices: (N, 3) garment on the canonical mean body; template_faces: (F, 3).
+        template_vertices: (N, 3) garment on the canonical body of shape ``start_betas`` (the mean
+            body by default); template_faces: (F, 3).
         body: a :class:`dig_models.body.BodyModel` (canonical frame conventions).
         betas: (B,) target body shape.
         poses: (T, J, 3) axis-angle motion; frame t of the result is recorded at poses[t].
@@ -157,6 +168,7 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
         pinned: (N,) bool vertices that move with the body instead of being simulated (a belt,
             :func:`data.garments.belt_vertices`): skinned with the weights and shape displacement of
             their closest body vertex, interpolated linearly over the substeps.
+        start_betas: (B,) the body shape the garment was made on (default zeros: the mean body).
 
     Returns:
         :class:`DrapeResult` with the kept frames (transl is zero: the pelvis stays at the origin).
@@ -167,23 +179,29 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
     from data.mesh_queries import MeshQuery
 
     T = int(poses.shape[0])
-    settle_b, settle_p = _settle_schedule(betas.float(), poses[0].float(), cfg.settle_frames)
+    b0 = torch.zeros_like(betas.float()) if start_betas is None else torch.as_tensor(start_betas).float()
+    settle_b, settle_p = _settle_schedule(betas.float(), poses[0].float(), cfg.settle_frames, b0)
     all_b = torch.cat([settle_b, betas.float()[None].expand(T, -1)])
     all_p = torch.cat([settle_p, poses.float()])
     with torch.no_grad():
         bo = body(all_b, all_p, torch.zeros(len(all_b), 3))
         body_verts = bo.vertices.numpy().astype(np.float32)
-        rest = body().vertices[0].numpy().astype(np.float32)
+        rest_out = body(b0[None])
+        rest = rest_out.vertices[0].numpy().astype(np.float32)
         pin = np.zeros(len(template_vertices), bool) if pinned is None else np.asarray(pinned, bool)
         pin_idx = np.flatnonzero(pin)
-        if len(pin_idx):
-            from scipy.spatial import cKDTree
+        from scipy.spatial import cKDTree
 
-            # weights and shape displacement averaged over the 16 closest body vertices: the single
-            # closest one can jump between parts (jaw vs collar bone) from one garment vertex to the next
-            near = torch.as_tensor(cKDTree(rest).query(np.asarray(template_vertices)[pin_idx], k=16)[1])
+        # weights and shape displacement averaged over the 16 closest body vertices: the single
+        # closest one can jump between parts (jaw vs collar bone) from one garment vertex to the next
+        near_all = torch.as_tensor(cKDTree(rest).query(np.asarray(template_vertices), k=16)[1])
+        # per-vertex blended bone transforms of every frame, for carrying the cloth (cfg.carry)
+        carry_m = torch.einsum("vj,kjab->kvab", body.skinning_weights[near_all].mean(1),
+                               bo.transforms).numpy() if cfg.carry > 0 else None
+        if len(pin_idx):
+            near = near_all[torch.as_tensor(pin_idx)]
             x = torch.as_tensor(np.asarray(template_vertices)[pin_idx], dtype=torch.float32)
-            disp = body.shape_displacement(all_b)[:, near].mean(2)  # (K, P, 3)
+            disp = (body.shape_displacement(all_b) - body.shape_displacement(b0[None]))[:, near].mean(2)  # (K, P, 3)
             w = body.skinning_weights[near].mean(1)
             pin_path = torch.stack([body.skin((x + disp[k])[None], bo.transforms[k:k + 1], w)[0]
                                     for k in range(len(all_b))]).numpy().astype(np.float32)
@@ -243,6 +261,17 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
                 q_now = s0.particle_q.numpy()
                 q_now[pin_idx] = (1 - a) * prev + a * pin_path[k]
                 s0.particle_q.assign(q_now)
+            if carry_m is not None:
+                m_prev = carry_m[k - 1] if k > 0 else np.broadcast_to(np.eye(4, dtype=carry_m.dtype), carry_m.shape[1:])
+                m_a = (1 - a) * m_prev + a * carry_m[k]
+                m_b = (1 - (sub / cfg.substeps)) * m_prev + (sub / cfg.substeps) * carry_m[k]
+                step_m = np.linalg.solve(m_b.transpose(0, 2, 1), m_a.transpose(0, 2, 1)).transpose(0, 2, 1)
+                q_now = s0.particle_q.numpy()
+                moved = np.einsum("vab,vb->va", step_m[:, :3, :3], q_now) + step_m[:, :3, 3]
+                q_now = q_now + cfg.carry * (moved - q_now)
+                if len(pin_idx):
+                    q_now[pin_idx] = s0.particle_q.numpy()[pin_idx]
+                s0.particle_q.assign(q_now.astype(np.float32))
             if sub == 0 or cfg.collide_every_substep:
                 pipeline.collide(s0, contacts)
             s0.clear_forces()

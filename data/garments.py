@@ -142,13 +142,19 @@ class CanonicalBody:
 @lru_cache(maxsize=1)
 def canonical_body() -> CanonicalBody:
     """Load the mean Anny body in the canonical pose (cached)."""
+    return shaped_canonical_body(None)
+
+
+def shaped_canonical_body(betas=None, body=None) -> CanonicalBody:
+    """The Anny body of shape ``betas`` ((B,) tensor; None = the mean body) in the canonical pose:
+    garments are made on it to fit a particular body."""
     import torch
 
     from dig_models.body import load_body_model
 
-    body = load_body_model("anny")
+    body = body or load_body_model("anny")
     with torch.no_grad():
-        out = body()
+        out = body(None if betas is None else torch.as_tensor(betas, dtype=body.dtype)[None])
     v = out.canonical_vertices[0].double().numpy()
     j = out.canonical_joints[0].double().numpy()
     names = list(body.joint_names)

@@ -10,6 +10,11 @@ Splits: ``train`` sequences use training garments on motions of the training CMU
 ``test_hard`` sequences use unseen garments on motions of the held-out subjects
 (:func:`data.poses.is_held_out`). TEST EASY is not stored: it is the last 10 % of the frames of
 each train sequence (:func:`easy_split_frames`).
+
+Each sequence's body is an adult of random shape (:func:`body_shape`); its garment is made on
+that body, simulated on it, and stored as the neutral-shape template on the mean body (the
+supplementary's transform, :func:`data.cloth3d.neutral_shape`), so garments fit the body they
+are draped on instead of a mean-shaped child.
 """
 from __future__ import annotations
 
@@ -25,9 +30,11 @@ import torch
 
 from data.drape import DrapeConfig, drape_sequence, procedural_motion, random_betas
 from data.formats import SequenceData, save_index, save_sequence
-from data.garments import (LOWER_FAMILIES, UPPER_FAMILIES, make_garment, params_to_json, sample_params,
-                           belt_vertices)
+from data.cloth3d import neutral_shape
+from data.garments import (LOWER_FAMILIES, UPPER_FAMILIES, belt_vertices, canonical_body, make_garment,
+                           params_to_json, sample_params, shaped_canonical_body)
 
+RESUME_DEFAULTS = {"drape": ("max_distance",)}
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "datasets" / "dig_default"
 
 
@@ -135,25 +142,38 @@ def motion_for(entry: dict, cfg: MakeConfig, body, corpora) -> tuple[torch.Tenso
         "keypose_subjects": [corpus.subjects[i] for i in idx], "keypose_corpus_index": [int(i) for i in idx]}
 
 
+def body_shape(seed: int, body) -> torch.Tensor:
+    """(B,) the body shape of a sequence: the body model's typical adult plus N(0, 0.5²) clipped to ±1
+    (β = 0 of Anny is a 13-year-old: garments and fits are about adults)."""
+    mean = torch.zeros(body.num_betas)
+    for i, v in body.typical_phenotype_betas.items():
+        mean[i] = v
+    return mean + random_betas(seed, body.num_betas, std=0.5, clip=1.0)
+
+
 def _make_one(entry: dict, cfg: MakeConfig, body, corpora, drape_cfg: DrapeConfig, bar=None) -> SequenceData:
+    betas = body_shape(entry["garment_seed"], body)
+    # the garment is made to fit this body (in the canonical pose), simulated on it, and stored as its
+    # neutral-shape template on the mean body, the space the DIG models live in
+    shaped = shaped_canonical_body(betas, body)
     params, err = None, None
     for attempt in range(5):  # a garment whose openings come out wrong is redrawn from a derived seed
         p = sample_params(entry["family"], entry["garment_seed"] + 1_000_000 * attempt)
         try:
-            v, f = make_garment(p)
+            v, f = make_garment(p, body=shaped)
             params = p
             break
         except RuntimeError as e:
             err = e
     if params is None:
         raise RuntimeError(f"sequence {entry['id']}: no valid garment after 5 draws ({err})")
-    betas = random_betas(entry["garment_seed"])
     poses, motion_info = motion_for(entry, cfg, body, corpora)
     total = drape_cfg.settle_frames + len(poses)
     if bar is not None:
         bar.reset(total=total)
     res = drape_sequence(v, f, body, betas, poses, drape_cfg, progress=(lambda k: bar.update(1)) if bar else None,
-                         pinned=belt_vertices(v, f, params))
+                         pinned=belt_vertices(v, f, params), start_betas=betas)
+    v = neutral_shape(v, f, shaped.vertices, canonical_body().vertices).astype(np.float32)
     frames = {"garment_vertices": res.garment_vertices, "betas": res.betas, "pose": res.pose,
               "transl": res.transl, "frame_index": res.frame_index}
     inside = res.inside_fraction
@@ -188,10 +208,11 @@ def make_dataset(out: str | Path = DEFAULT_OUT, cfg: MakeConfig = CONFIGS["defau
     cfg_path = out / "config.json"
     if cfg_path.is_file():
         old = json.loads(cfg_path.read_text())
-        # settings added after a folder was started are read at their defaults, so it can resume
-        for part, new in config.items():
-            for k, v in new.items():
-                old.setdefault(part, {}).setdefault(k, v)
+        # checks added after a folder was started (they change no recorded frame) are read at
+        # their defaults, so the folder can resume
+        for part, keys in RESUME_DEFAULTS.items():
+            for k in keys:
+                old.setdefault(part, {}).setdefault(k, config[part][k])
         if old != json.loads(json.dumps(config)):
             raise ValueError(f"{cfg_path}: the folder holds a dataset made with another config; "
                              f"use another --out or delete the folder")

@@ -91,3 +91,42 @@ def test_belt_vertices_follow_the_body(body):
     expect = v[pin] @ rot.T
     got = res.garment_vertices[-1][pin]
     assert np.abs(got - expect).max() < 5e-3
+
+
+def test_sleeve_stays_on_the_arm_and_garment_fits_a_shaped_body(body):
+    # the garment is made on a body of shape β and carried by the arm's motion: the sleeve ends
+    # where rigid skinning puts it (within a few cm), not left behind around the old arm position
+    from data.cloth3d import neutral_shape
+    from data.garments import canonical_body, shaped_canonical_body
+
+    torch.set_num_threads(1)
+    betas = torch.tensor([0.5, 1.1, 0.0, 0.5, 0.3, 0.0])
+    shaped = shaped_canonical_body(betas, body)
+    params = G.sample_params("longsleeve", 3)
+    v, f = G.make_garment(params, body=shaped)
+    n = 8
+    poses = torch.zeros(n, body.num_joints, 3)
+    poses[:, body.joint_index("LeftArm"), 2] = torch.linspace(0.15, 1.2, n)  # the left arm goes up
+    cfg = dataclasses.replace(D.DrapeConfig(), settle_frames=2)
+    res = D.drape_sequence(v, f, body, betas, poses, cfg, pinned=G.belt_vertices(v, f, params), start_betas=betas)
+    assert len(res.frame_index) == n
+    with torch.no_grad():
+        out = body(betas[None], poses[-1:])
+    sleeve = v[:, 0] > shaped.joints["LeftForeArm"][0]  # left forearm part of the sleeve
+    hand = out.joints[0, body.joint_index("LeftHand")].numpy()
+    elbow = out.joints[0, body.joint_index("LeftForeArm")].numpy()
+    q = res.garment_vertices[-1][sleeve]
+    # distance of the sleeve's vertices to the posed forearm segment
+    d = elbow - hand
+    t = np.clip(((q - hand) @ d) / (d @ d), 0, 1)
+    dist = np.linalg.norm(q - (hand + t[:, None] * d), axis=1)
+    assert np.median(dist) < 0.08
+    # the stored template is the neutral shape: on the mean body with the gap it had on the shaped one
+    from data.mesh_queries import MeshQuery
+
+    mean = canonical_body()
+    vn = neutral_shape(v, f, shaped.vertices, mean.vertices)
+    gap_shaped = MeshQuery(shaped.vertices, shaped.faces).unsigned_distance(v)
+    gap_neutral = MeshQuery(mean.vertices, mean.faces).unsigned_distance(vn)
+    assert np.median(np.abs(gap_neutral - gap_shaped)) < 0.005
+    assert np.abs(vn - v).max() > 0.02  # the shapes differ: the transform did move it
