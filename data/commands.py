@@ -30,6 +30,7 @@ def register(sub) -> None:
     m.add_argument("--frames", type=int, default=None, help="motion frames per sequence")
     m.add_argument("--seed", type=int, default=None)
     m.add_argument("--motion", choices=["cmu", "procedural"], default=None, help="motion source")
+    m.add_argument("--workers", type=int, default=1, help="sequences simulated in parallel processes (default 1)")
     m.set_defaults(func=_cmd_make)
 
     s = dsub.add_parser("show", help="render a few draped frames of a sequence (body + garment) to a PNG")
@@ -62,7 +63,9 @@ def _cmd_make(args: argparse.Namespace) -> int:
     over = {k: getattr(args, k) for k in ("n_upper", "n_lower", "n_hard_upper", "n_hard_lower", "frames", "seed",
                                           "motion") if getattr(args, k) is not None}
     cfg = dataclasses.replace(cfg, **over)
-    make_dataset(Path(args.out) if args.out else DEFAULT_OUT, cfg)
+    if args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    make_dataset(Path(args.out) if args.out else DEFAULT_OUT, cfg, workers=args.workers)
     return 0
 
 

@@ -55,7 +55,7 @@ class MakeConfig:
     n_lower: int = 24
     n_hard_upper: int = 2
     n_hard_lower: int = 2
-    frames: int = 44
+    frames: int = 52
     settle_frames: int = 16
     seed: int = 0
     motion: str = "cmu"
@@ -194,9 +194,32 @@ def _make_one(entry: dict, cfg: MakeConfig, body, corpora, drape_cfg: DrapeConfi
     return SequenceData(v, f, garment, frames, meta)
 
 
+_WORKER: dict = {}
+
+
+def _worker_make(job) -> tuple[str, dict]:
+    """Pool worker: simulate one planned sequence and write it to its temporary folder."""
+    entry, cfg, drape_cfg, out = job
+    if not _WORKER:
+        from dig_models.body import load_body_model
+
+        torch.set_num_threads(1)
+        body = load_body_model("anny")
+        _WORKER.update(body=body, corpora=_cmu_corpora(body) if cfg.motion == "cmu" else None)
+    seq = _make_one(entry, cfg, _WORKER["body"], _WORKER["corpora"], drape_cfg)
+    tmp = Path(out) / f".tmp_{entry['id']}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    save_sequence(tmp, seq)
+    return entry["id"], seq.meta
+
+
 def make_dataset(out: str | Path = DEFAULT_OUT, cfg: MakeConfig = CONFIGS["default"],
-                 drape_cfg: DrapeConfig | None = None, log=print) -> list[dict]:
-    """Generate (or finish) the dataset in ``out``; returns the index entries."""
+                 drape_cfg: DrapeConfig | None = None, log=print, workers: int = 1) -> list[dict]:
+    """Generate (or finish) the dataset in ``out``; returns the index entries.
+
+    ``workers`` > 1 simulates that many sequences at once in spawned processes; the parent alone
+    renames finished sequences into place and rewrites the index."""
     from tqdm import tqdm
 
     from dig_models.body import load_body_model
@@ -240,23 +263,34 @@ def make_dataset(out: str | Path = DEFAULT_OUT, cfg: MakeConfig = CONFIGS["defau
     log(f"dig data make: {len(entries)} sequences planned, {len(entries) - len(todo)} already done, "
         f"writing to {out}")
     t_start = time.perf_counter()
-    frames_bar = tqdm(total=1, desc="frames", unit="frame", position=1, leave=False)
-    for e in tqdm(todo, desc="sequences", unit="seq", position=0):
-        seq = _make_one(e, cfg, body, corpora, drape_cfg, bar=frames_bar)
-        tmp = out / f".tmp_{e['id']}"
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        save_sequence(tmp, seq)
-        final = out / e["id"]
+
+    def commit(seq_id: str, m: dict) -> None:
+        tmp, final = out / f".tmp_{seq_id}", out / seq_id
         if final.exists():  # a folder without DONE (cannot normally happen: the rename is atomic)
             shutil.rmtree(final)
         tmp.rename(final)
         save_index(out / "index.json", index_entries(), config)
-        m = seq.meta
-        tqdm.write(f"{e['id']}: {m['recorded_frames']}/{m['requested_frames']} frames, "
+        tqdm.write(f"{seq_id}: {m['recorded_frames']}/{m['requested_frames']} frames, "
                    f"{m['seconds_per_frame']:.2f} s/frame, dropped {m['dropped_frames']}, "
                    f"inside mean {100 * (m['interpenetration']['mean'] or 0):.2f} %")
-    frames_bar.close()
+
+    if workers > 1 and len(todo) > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(min(workers, len(todo))) as pool:
+            jobs = [(e, cfg, drape_cfg, str(out)) for e in todo]
+            for seq_id, m in tqdm(pool.imap_unordered(_worker_make, jobs), total=len(todo), desc="sequences", unit="seq"):
+                commit(seq_id, m)
+    else:
+        frames_bar = tqdm(total=1, desc="frames", unit="frame", position=1, leave=False)
+        for e in tqdm(todo, desc="sequences", unit="seq", position=0):
+            seq = _make_one(e, cfg, body, corpora, drape_cfg, bar=frames_bar)
+            tmp = out / f".tmp_{e['id']}"
+            if tmp.exists():
+                shutil.rmtree(tmp)
+            save_sequence(tmp, seq)
+            commit(e["id"], seq.meta)
+        frames_bar.close()
     done = index_entries()
     save_index(out / "index.json", done, config)
     log(f"dig data make: {len(done)} sequences, {sum(d['num_frames'] for d in done)} frames in {out} "

@@ -118,3 +118,15 @@ def test_plan_and_splits():
     assert hard and not {e["garment_seed"] for e in hard} & {e["garment_seed"] for e in train}
     assert CONFIGS["default"].frames >= 40
     assert easy_split_frames(44) == slice(40, 44) and easy_split_frames(5) == slice(4, 5)
+
+
+def test_make_with_two_workers(tmp_path):
+    out = tmp_path / "ds2"
+    r = subprocess.run(_make_cmd(out) + ["--workers", "2"], cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    expected = [e["id"] for e in plan(CONFIGS["tiny"])]
+    assert [e["id"] for e in load_index(out)] == expected  # plan order, whatever finished first
+    assert sorted(p.name for p in out.iterdir() if p.is_dir()) == sorted(expected)
+    for i in expected:
+        seq = load_sequence(out / i)
+        assert seq.num_frames + sum(seq.meta["dropped_frames"].values()) == CONFIGS["tiny"].frames
