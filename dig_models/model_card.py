@@ -1,0 +1,104 @@
+"""Write the garment models' MODEL_CARD.md from what the training runs and `dig eval models` recorded.
+
+    python -m dig_models.model_card --data datasets/dig_default --eval runs/eval_s2 \
+        --runs runs/sdf_upper_full runs/blend_upper runs/deform_upper ... [--out DIR/MODEL_CARD.md]
+
+Every figure in the card is read from a file a command wrote (``summary.json`` of each run
+folder, ``eval_models.json``, the dataset's ``meta.json``); nothing is typed in by hand.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+
+SHIPPED = Path(__file__).resolve().parent / "weights" / "garments"
+
+
+def dataset_rows(data_dir: Path) -> tuple[list[str], dict]:
+    """Markdown rows (class, split, sequences, frames) and totals of a dataset folder."""
+    rows: dict[tuple[str, str], list[int]] = defaultdict(lambda: [0, 0])
+    dropped: dict[str, int] = defaultdict(int)
+    spf = []
+    for meta_path in sorted(data_dir.glob("*/meta.json")):
+        if not (meta_path.parent / "DONE").is_file():
+            continue
+        m = json.loads(meta_path.read_text())
+        cls = json.loads((meta_path.parent / "garment.json").read_text()).get("class", "?")
+        r = rows[(cls, m.get("split", "?"))]
+        r[0] += 1
+        r[1] += int(m["recorded_frames"])
+        for k, v in m.get("dropped_frames", {}).items():
+            dropped[k] += int(v)
+        spf.append(float(m.get("seconds_per_frame", 0.0)))
+    lines = ["| class | split | sequences (garments) | recorded frames |", "|---|---|---|---|"]
+    lines += [f"| {c} | {s} | {k} | {n} |" for (c, s), (k, n) in sorted(rows.items())]
+    return lines, {"dropped": dict(dropped), "seconds_per_frame": sum(spf) / max(len(spf), 1)}
+
+
+def run_line(run_dir: Path) -> str | None:
+    p = run_dir / "summary.json"
+    if not p.is_file():
+        return None
+    s = json.loads(p.read_text())
+    extra = [f"{s.get('garments')} garments"]
+    if "train_frames" in s:
+        extra.append(f"{s['train_frames']} train frames")
+    if "points" in s:
+        extra.append(f"{s['points']} target points")
+    fin = ", ".join(f"{k} {v:.4g}" for k, v in s.get("final", {}).items())
+    done = "complete" if s.get("complete", True) else "stopped early"
+    return (f"- `{s.get('command', '?')}` — {', '.join(extra)}; {s['steps']} steps ({done}) in "
+            f"{s['seconds'] / 60:.1f} min on 1 thread of a 2-core CPU; final {fin} → `{s.get('out', '?')}`")
+
+
+def build(data_dir: Path, eval_dir: Path, runs: list[Path], weights: Path = SHIPPED, notes: str = "") -> str:
+    from dig_models.eval_models import markdown
+
+    lines = ["# Garment models (DIG): SDF auto-decoders and skinning models, `upper` and `lower`", "",
+             "Loaded by name: `from dig_models.garment_model import load_garment_model; "
+             "gm = load_garment_model('upper')` (files `{class}_sdf.safetensors`, `{class}_skinning.safetensors`, "
+             "fp16 tensors, config in the metadata; `$DIG_WEIGHTS_DIR` or `path=` overrides the folder). "
+             "This card is written by `python -m dig_models.model_card` from the runs' records.", "",
+             "## Files", "", "| file | size |", "|---|---|"]
+    lines += [f"| {f.name} | {f.stat().st_size / 1e6:.2f} MB |" for f in sorted(weights.glob("*.safetensors"))]
+    table, totals = dataset_rows(data_dir)
+    lines += ["", "## Data", "", f"`{data_dir}`, made by `dig data make` (its `config.json` records the settings) "
+              "and `dig preprocess` (256³, ε = 10 mm, μ = 2 mm, N = 1000); "
+              f"{totals['seconds_per_frame']:.2f} s per simulated frame on average; dropped frames "
+              f"{totals['dropped']}.", ""] + table
+    lines += ["", "Deform training uses the first 90 % of each train sequence's frames; TEST EASY is the last "
+              "10 % (`data.make.easy_split_frames`), TEST HARD the `test_hard` sequences (unseen garments and "
+              "motions)."]
+    lines += ["", "## How they were trained (exact commands)", ""]
+    lines += [ln for ln in (run_line(r) for r in runs) if ln]
+    lines += ["", "Runs checkpoint into their run folder (`checkpoint.pt`); `--resume` continues an interrupted "
+              "run (a resumed run keeps the LR schedule of its first call, so resume with the same arguments).", ""]
+    if notes:
+        lines += ["## Notes", "", notes, ""]
+    ev = json.loads((eval_dir / "eval_models.json").read_text())
+    lines += ["## Figures reached", "", f"`dig eval models --data {ev['data']} --max-frames 4` (marching cubes at "
+              f"{ev['resolution']}³; {ev['seconds'] / 60:.1f} min):", "", markdown(ev)]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", required=True, type=Path)
+    p.add_argument("--eval", required=True, type=Path, help="folder with eval_models.json")
+    p.add_argument("--runs", nargs="+", type=Path, default=[], help="run folders (summary.json), in training order")
+    p.add_argument("--weights", type=Path, default=SHIPPED)
+    p.add_argument("--notes", default="", help="a paragraph of notes")
+    p.add_argument("--out", type=Path, default=SHIPPED / "MODEL_CARD.md")
+    a = p.parse_args(argv)
+    text = build(a.data, a.eval, a.runs, a.weights, a.notes)
+    tmp = a.out.with_name(a.out.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(a.out)
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
