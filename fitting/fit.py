@@ -17,8 +17,38 @@ Stages (measured on the shipped example, see benchmarks/fit.py):
 Garments are re-extracted by marching cubes every ``reextract_every`` iterations of the
 garment stage; between re-extractions, the vertices carry ∂x/∂z = −n ∂f/∂z
 (:func:`dig_models.meshing.differentiable_surface`) and the per-point skinning inputs are
-cached (:class:`dig_models.skinning.DrapeInputs`), so an iteration costs one SDF pass at
-the vertices, one body pass, one render and its backward.
+cached (:class:`dig_models.skinning.DrapeInputs`), so an iteration costs one body pass,
+one render and its backward, and an SDF pass at the vertices the backward reaches.
+
+Speed (``dig fit`` of ``examples/tshirt_trousers``, 256², body + two garments, 150
+iterations, this project's 2-core CPU machine while other jobs ran on it; seconds vary by
+±25 % with that load, and IoUs by ±0.05 between runs because drjit's scatter-add order is not
+deterministic):
+
+| | before | after |
+|---|---|---|
+| total | 370 s | 61–77 s |
+| global / body / garments stages | 16 / 29 / 314 | 6–7 / 6–13 / 42–46 |
+| marching cubes / skinning MLPs / SDF | 61 / 38 / 33 | 9–10 / 11–15 / 0.6–0.8 |
+| render / backward | 32 / 154 | 10–14 / 23–30 |
+
+What did it, largest first: torch on one thread while fitting (``torch_threads``; two
+OpenMP threads beside drjit's pool made a garment iteration 4× slower); the garment SDF
+evaluated lazily in the backward pass at silhouette vertices only (:func:`lazy_surface`);
+the garment stage at 192² with 2 spp and its last 10 iterations at full resolution;
+re-extraction every 10 iterations at 97³ with 6,000 faces; model weights frozen. Tried and
+not kept: 2 torch threads for the extractions (slower inside a fit: 45 s instead of 20 s of
+marching cubes + skinning), 1 drjit thread (no gain), spp 2 in the global/body stages (no
+gain), 1 spp in the garment stage (the backward 33 → 32 s at 256² vs 2 spp at 192², and a
+noisier body IoU). A render's fixed cost is Mitsuba's scene update after new vertex
+positions, ~1.5 µs per triangle (~75 ms for body + garments), whatever the resolution.
+
+Interpenetration: the garment is a ~2 cm shell (|f| − ε), so IR (:mod:`dig_models.metrics`)
+counts its inner sheet wherever the garment lies within ~2 cm of the skin; it is 4–6 % per
+garment on the example (reported in ``report.json``). The optional penalty
+(``w_interpenetration``) lowered it to 2.3 / 3.1 % at w 0.3 with a 2.5 cm margin, but
+upper/lower IoU fell by ~0.05; larger weights make the garment IoUs collapse, so it is off
+by default.
 
 Camera: world = camera frame (OpenCV axes). The body model's y-up frame is brought into it
 by the global orientation, initialised to a half turn about x (upright, facing the camera).
@@ -64,16 +94,48 @@ class FitConfig:
         w_keypoints: weight of the 2D keypoint term (pixels² / image diagonal², robust). (Default: 1.0)
         w_pose_prior / w_shape_prior: prior weights. (Default: 0.02 / 0.01)
         w_latent: ‖z − z̄‖² regulariser, keeps z in the learned space. (Default: 0.05)
-        mc_resolution: marching-cubes grid of the garments. (Default: 129)
-        reextract_every: iterations between garment re-extractions. (Default: 5)
+        mc_resolution: marching-cubes grid of the final garment extraction (the meshes written
+            out). (Default: 129)
+        fit_mc_resolution: marching-cubes grid of the re-extractions while fitting, at most
+            ``mc_resolution``; 0: ``mc_resolution``. 97 evaluates the SDF at ~30 % fewer grid
+            nodes than 129 (0.5–0.8 s instead of 0.9–1.0 s per garment) and still resolves the
+            ~2 cm shell (grid step 1.3 cm). (Default: 97)
+        reextract_every: iterations between garment re-extractions; z moves little in 10
+            iterations (lr 0.01) and each re-extraction of two garments costs ~1.5–3 s.
+            (Default: 10)
         top_k: sparse w(x) entries kept per garment vertex. (Default: 32)
         max_garment_faces: garment meshes are decimated (quadric, fast-simplification) to
             at most this many faces while fitting — the shell of a pair of trousers has ~65k
-            faces at 129³, and render, backward and SDF costs grow with it; the final
-            extraction written out is not decimated. (Default: 12000)
+            faces at 129³, and render, backward and skinning costs grow with it; the final
+            extraction written out is not decimated. (Default: 6000)
         optimise_body: False keeps the initial body fixed and fits the garments only
             (all iterations go to the garment stage). (Default: True)
         seed: render-noise seed. (Default: 0)
+        garment_spp: samples per pixel in the garment stage, for the primal image and the
+            projective (silhouette) gradient samples alike; the backward cost is proportional to
+            it (spp × pixels silhouette samples). (Default: 2)
+        garment_resolution: longest side of the masks in the garment stage except its last
+            ``fine_iters`` iterations, which render at ``resolution``; 0: ``resolution``.
+            (Default: 192)
+        fine_iters: last iterations of the garment stage at full resolution. (Default: 10)
+        w_interpenetration: weight of the garment–body interpenetration penalty
+            (:meth:`Fitter.interpenetration`), 0: off. Measured on the shipped example it
+            trades IoU for IR (see the module doc), so it is off by default. (Default: 0.0)
+        interpenetration_margin: clearance (m) the shell's outer sheet should keep from the
+            body; the shell is ~2 cm thick (2ε), so the inner sheet is outside the body only
+            when this exceeds ~0.02. (Default: 0.005)
+        interpenetration_body_grad: the penalty also moves the body (it shrinks under its
+            clothes), not only the garments. (Default: True)
+        lazy_sdf: evaluate the garment SDF only in the backward pass and only at vertices whose
+            gradient is non-zero (:func:`lazy_surface`); False: at every vertex in the forward
+            pass (:func:`dig_models.meshing.differentiable_surface`). (Default: True)
+        torch_threads: torch threads while fitting, 0: unchanged. The loop's tensors are small;
+            two OpenMP threads beside drjit's pool (and other jobs) on 2 cores made a garment
+            iteration 2.8 s instead of 0.7 s. (Default: 1)
+        extraction_threads: torch threads for re-extractions, 0: the process's thread count.
+            Alone, the skinning field's 13,718-way softmax runs 1.3–1.7 s per 10k points on 2
+            threads and 2.4 s on 1, but inside a fit (drjit's pool beside it, a loaded machine)
+            2 threads made marching cubes + skinning 45 s instead of 20 s. (Default: 1)
     """
 
     iters: int = 150
@@ -91,20 +153,21 @@ class FitConfig:
     w_shape_prior: float = 0.01
     w_latent: float = 0.05
     mc_resolution: int = 129
-    reextract_every: int = 5
+    reextract_every: int = 10
     top_k: int = 32
-    max_garment_faces: int = 12000
+    max_garment_faces: int = 6000
     optimise_body: bool = True
     seed: int = 0
-    garment_spp: int = 4
-    garment_resolution: int = 0
-    fine_iters: int = 0
-    fit_mc_resolution: int = 0
+    garment_spp: int = 2
+    garment_resolution: int = 192
+    fine_iters: int = 10
+    fit_mc_resolution: int = 97
     w_interpenetration: float = 0.0
     interpenetration_margin: float = 0.005
     interpenetration_body_grad: bool = True
     lazy_sdf: bool = True
     torch_threads: int = 1
+    extraction_threads: int = 1
 
     def stage_iters(self, with_garments: bool = True) -> list[int]:
         """Iterations of each stage; without garments the last stage's share goes to ``body``."""
@@ -270,7 +333,7 @@ class Fitter:
                                                                                    config.spp, device)
         # the garment stage: garment_resolution (longest side) and garment_spp, and the
         # last fine_iters iterations at full resolution
-        gr = config.garment_resolution or max(h, w)
+        gr = min(config.garment_resolution or max(h, w), max(h, w))
         gw, gh = max(16, round(w * gr / max(h, w))), max(16, round(h * gr / max(h, w)))
         self.garment_level = self._level(gw, gh, config.garment_spp, device)[1:]
         self.fine_level = self._level(w, h, config.garment_spp, device)[1:] if config.fine_iters > 0 else self.garment_level
@@ -278,7 +341,8 @@ class Fitter:
         self.params = initial_body(body, target, camera, init)
         self.garments = {g: GarmentState(m, m.mean_latent.clone()) for g, m in garments.items()}
         self.meshing = _meshing(config.mc_resolution)  # the final extraction
-        self.fit_meshing = _meshing(config.fit_mc_resolution or config.mc_resolution)  # re-extractions while fitting
+        # re-extractions while fitting: never finer than the final one
+        self.fit_meshing = _meshing(min(config.fit_mc_resolution or config.mc_resolution, config.mc_resolution))
         self._body_query = None
         self.history: list[dict[str, float]] = []
         self.seconds: dict[str, float] = {}
@@ -306,7 +370,16 @@ class Fitter:
 
     # ---------------------------------------------------------------- garments
     def _extract(self, g: GarmentState, decimate: bool = True) -> None:
-        """Marching cubes of f(·, z) (decimated unless ``decimate`` is False) and the per-vertex caches."""
+        """Marching cubes of f(·, z) (decimated unless ``decimate`` is False) and the per-vertex caches,
+        on ``extraction_threads`` torch threads (large batched MLP evaluations, unlike the loop's)."""
+        threads = torch.get_num_threads()
+        torch.set_num_threads(getattr(self, "_extraction_threads", threads))
+        try:
+            self._extract_now(g, decimate)
+        finally:
+            torch.set_num_threads(threads)
+
+    def _extract_now(self, g: GarmentState, decimate: bool) -> None:
         t = time.perf_counter()
         mesh = g.model.canonical_mesh(g.z, self.fit_meshing if decimate else self.meshing)
         nf = mesh.faces.shape[0]
@@ -409,11 +482,17 @@ class Fitter:
         return out, posed, masks
 
     def interpenetration(self, body_vertices: torch.Tensor, posed: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Mean over garment vertices of relu(margin − d)², d the signed distance to the posed
-        body (negative inside), in cm²: the closest body point and the inside/outside sign
-        (winding number, :class:`data.mesh_queries.MeshQuery`) are found without gradient,
-        then d = sign·‖x − p‖ is differentiable w.r.t. the garment vertex x and — with
-        ``interpenetration_body_grad`` — the body vertices spanning p."""
+        """Σ over garments of the mean over their vertices of (100·relu(margin − d))² (cm²), d the
+        signed distance to the posed body (negative inside).
+
+        The closest body point p and the inside/outside sign (winding number,
+        :class:`data.mesh_queries.MeshQuery`) are found without gradient; d = sign·‖x − p‖ is
+        then differentiable w.r.t. the body vertices spanning p (``interpenetration_body_grad``:
+        the body shrinks under its clothes) and the garment vertex x. Only vertices of the
+        shell's outer sheet (posed normal along the body's outward normal) count: an
+        inner-sheet vertex pushed out of the body moves the surface into the shell, i.e. thins
+        it through z until the garment vanishes (measured: all garment IoUs 0 at w = 1), and
+        detaching its x instead lets the body escape rigidly from the garment (body IoU 0)."""
         from data.mesh_queries import MeshQuery
 
         t = time.perf_counter()
@@ -423,14 +502,22 @@ class Fitter:
             self._body_query = MeshQuery(bv.detach(), self.body.faces)
         else:
             self._body_query.update(bv.detach())
+        bf = self.body.faces
         total = bv.new_zeros(())
-        for v in posed.values():
+        for name, v in posed.items():
             q = self._body_query.closest(v.detach(), max_dist=0.3, sign="winding")
             found = torch.from_numpy(q.face >= 0)
             face = torch.from_numpy(q.face).clamp_min(0)
-            p = (torch.from_numpy(q.bary)[..., None] * bv[self.body.faces[face]]).sum(1)
+            with torch.no_grad():
+                bd = bv.detach()
+                n_body = torch.linalg.cross(bd[bf[face, 1]] - bd[bf[face, 0]], bd[bf[face, 2]] - bd[bf[face, 0]])
+                vd, gf = v.detach(), self.garments[name].faces
+                fn = torch.linalg.cross(vd[gf[:, 1]] - vd[gf[:, 0]], vd[gf[:, 2]] - vd[gf[:, 0]])
+                n_garment = torch.zeros_like(vd).index_add_(0, gf.reshape(-1), fn.repeat_interleave(3, 0))
+                outer = (n_garment * n_body).sum(-1) > 0
+            p = (torch.from_numpy(q.bary)[..., None] * bv[bf[face]]).sum(1)
             d = torch.from_numpy(q.sign) * ((v - p) ** 2).sum(-1).add(1e-12).sqrt()
-            pen = torch.relu(c.interpenetration_margin - d) * found
+            pen = torch.relu(c.interpenetration_margin - d) * (found & outer)
             total = total + (100.0 * pen).pow(2).mean()
         self.timing["interp"] += time.perf_counter() - t
         return total
@@ -482,6 +569,7 @@ class Fitter:
         """The staged optimisation; torch runs on ``config.torch_threads`` threads meanwhile and
         the models' weights are frozen (only β, θ, t, s and z receive gradients)."""
         threads = torch.get_num_threads()
+        self._extraction_threads = self.config.extraction_threads or threads
         modules = [self.body, *(m for m in (self.pose_prior, self.shape_prior) if isinstance(m, torch.nn.Module))]
         for g in self.garments.values():
             modules += [g.model.sdf] + ([g.model.skinning] if g.model.skinning is not None else [])
@@ -558,6 +646,8 @@ class Fitter:
 
             ir = {k: interpenetration_ratio(v, self.garments[k].faces, out.vertices[0], self.body.faces)
                   for k, v in posed.items()}
+        sdf_points = self.timing.pop("sdf_points", 0)
+        logger.info("lazy SDF backward: %d garment vertex evaluations in all", sdf_points)
         self.seconds.update({f"{k}_s": v for k, v in self.timing.items()})
         return FitResult(detached, self.garments, out.vertices[0].detach(), {k: v.detach() for k, v in posed.items()},
                          fitted_camera, masks, self.target, ious, self.history, dict(self.seconds), ir)

@@ -16,7 +16,7 @@ from dig_models.garment_model import save_sdf, save_skinning
 from dig_models.sdf import GarmentSDF, GarmentSDFConfig
 from dig_models.skinning import GarmentSkinning, SkinningConfig
 from fitting.camera import Camera
-from fitting.fit import FitConfig, Fitter
+from fitting.fit import FitConfig, Fitter, lazy_surface
 from fitting.render import MaskRenderer, MeshInput
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -48,6 +48,30 @@ def upright(transl=(0.0, 0.1, 3.0), yaw=0.0):
     r = roma.rotvec_to_rotmat(torch.tensor([math.pi, 0, 0])) @ roma.rotvec_to_rotmat(torch.tensor([0, yaw, 0.0]))
     pose[0, 0] = roma.rotmat_to_rotvec(r)
     return pose, torch.tensor([list(transl)])
+
+
+def test_lazy_surface_matches_differentiable_surface():
+    """Same value (x) and the same ∂L/∂z as differentiable_surface, with f evaluated in the
+    backward pass at the vertices whose gradient is non-zero only."""
+    from dig_models.meshing import differentiable_surface
+
+    torch.manual_seed(0)
+    sdf = GarmentSDF(GarmentSDFConfig(width=32, geometric_init_radius=0.45)).double()
+    with torch.no_grad():
+        for lin in sdf.layers:  # make the latent matter
+            lin.weight.add_(0.1 * torch.randn_like(lin.weight))
+    x = torch.nn.functional.normalize(torch.randn(200, 3, dtype=torch.float64), dim=-1) * 0.45
+    z = (0.1 * torch.randn(12, dtype=torch.float64)).requires_grad_(True)
+    _, n = sdf.value_and_normal(x, z.detach())
+    w = torch.randn(200, 3, dtype=torch.float64)
+    w[::3] = 0.0  # vertices without gradient (as off-silhouette vertices of a render)
+    timing = {}
+    xs = lazy_surface(sdf, x, z, n, timing)
+    assert torch.equal(xs, x)
+    (g_lazy,) = torch.autograd.grad((xs * w).sum(), z)
+    (g_ref,) = torch.autograd.grad((differentiable_surface(x, sdf(x, z), n) * w).sum(), z)
+    assert torch.allclose(g_lazy, g_ref, rtol=1e-10, atol=1e-12) and g_ref.abs().max() > 1e-6
+    assert timing["sdf_points"] == 200 - len(range(0, 200, 3))
 
 
 def test_recovers_global_translation_and_rotation(anny_body):
