@@ -21,7 +21,8 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import torch
+from dig_models.lazy import no_grad
+
 
 logger = logging.getLogger(__name__)
 
@@ -75,6 +76,7 @@ def load_corpus(poses_dir: str | Path, body):
 
 def prepare(corpus):
     """(train poses with mirror images, held-out corpus)."""
+    import torch
     from data.poses import mirror_pose, split_corpus
 
     train, held = split_corpus(corpus)
@@ -87,6 +89,7 @@ def prepare(corpus):
 
 # ---------------------------------------------------------------------- losses
 def _perturb(rot: torch.Tensor, std_rad: float, gen: torch.Generator) -> torch.Tensor:
+    import torch
     import roma
 
     noise = torch.randn(*rot.shape[:-2], 3, generator=gen, dtype=rot.dtype) * std_rad
@@ -103,6 +106,7 @@ def vae_losses(prior, rot: torch.Tensor, kin, cfg: PosePriorTrainConfig, gen: to
     Returns:
         dict of scalar tensors: rotmat, geodesic (rad), joints (m), kl, total.
     """
+    import torch
     import roma
 
     from data.poses import joints_from_pose
@@ -128,7 +132,7 @@ def vae_losses(prior, rot: torch.Tensor, kin, cfg: PosePriorTrainConfig, gen: to
 
 
 # ---------------------------------------------------------------------- evaluation
-@torch.no_grad()
+@no_grad
 def evaluate(prior, held_poses: torch.Tensor, seed: int = 0, num_random: int = 1000) -> dict:
     """Held-out figures: reconstruction error (degrees) and energy vs random poses.
 
@@ -140,6 +144,7 @@ def evaluate(prior, held_poses: torch.Tensor, seed: int = 0, num_random: int = 1
         fraction of (held-out, random) pairs in which the held-out pose has the lower energy
         (``..._latent_only``: the same with VPoser's ‖μ‖² alone).
     """
+    import torch
     from dig_models.pose_prior import geodesic_degrees, random_joint_angle_poses
 
     prior = prior.eval()
@@ -165,6 +170,7 @@ def evaluate(prior, held_poses: torch.Tensor, seed: int = 0, num_random: int = 1
 
 # ---------------------------------------------------------------------- training
 def _atomic_save(obj, path: Path) -> None:
+    import torch
     tmp = path.with_name(path.name + ".tmp")
     torch.save(obj, tmp)
     os.replace(tmp, path)
@@ -184,6 +190,7 @@ def train_pose_prior(train_poses: torch.Tensor, prior, kin, cfg: PosePriorTrainC
     Returns:
         {'epochs', 'seconds', 'final_loss'}.
     """
+    import torch
     from tqdm import tqdm
 
     from dig_models.body.lbs import pose_to_rotmat
@@ -245,6 +252,7 @@ def train_pose_prior(train_poses: torch.Tensor, prior, kin, cfg: PosePriorTrainC
 def run_training(poses_dir: Path, body_spec: str, out: Path, cfg: PosePriorTrainConfig,
                  hidden: int = 256, resume: bool = False, progress: bool = True, command: str = "") -> dict:
     """Load data, train, evaluate on the held-out split, write weights (atomically)."""
+    import torch
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # the model is small: more threads only contend on a shared CPU
     try:

@@ -39,7 +39,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 VARIANTS = {"full": ("sdf_samples.npz", 0.1), "no-grad": ("sdf_samples.npz", 0.0),
             "no-proc-no-grad": ("sdf_samples_noproc.npz", 0.0), "no-proc": ("sdf_samples_noproc.npz", 0.1)}
@@ -130,6 +129,7 @@ def train_sequences(data_dir: str | Path, garment_class: str, split: str = "trai
 
 def atomic_torch_save(obj, path: Path) -> None:
     """torch.save to a temp name, then rename (an interrupted write leaves the old file)."""
+    import torch
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     torch.save(obj, tmp)
@@ -138,6 +138,7 @@ def atomic_torch_save(obj, path: Path) -> None:
 
 def load_checkpoint(path: Path, expect_ids: list[str]) -> dict:
     """A trainer checkpoint, checked to be of the same garments."""
+    import torch
     try:
         ck = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:  # torch raises several types for truncated files
@@ -151,6 +152,7 @@ def load_checkpoint(path: Path, expect_ids: list[str]) -> dict:
 # ---------------------------------------------------------------------- data
 def load_sdf_samples(seqs: list[dict], filename: str) -> list[dict[str, torch.Tensor]]:
     """Per garment: ``xv`` (Nv, 3), ``sv`` (Nv,), ``xs`` (Ns, 3), ``ns`` (Ns, 3) float32 tensors."""
+    import torch
     out = []
     for s in seqs:
         path = s["path"] / filename
@@ -168,6 +170,7 @@ def load_sdf_samples(seqs: list[dict], filename: str) -> list[dict[str, torch.Te
 
 
 def _batch(samples: list[dict], gids: np.ndarray, cfg: SdfTrainConfig, rng: np.random.Generator):
+    import torch
     xv, sv, xs, ns = [], [], [], []
     for g in gids:
         s = samples[g]
@@ -190,6 +193,7 @@ def train_sdf(cfg: SdfTrainConfig, data_dir: str | Path, run_dir: str | Path, ou
     Returns:
         summary dict: garments, steps, seconds, final loss terms, out path.
     """
+    import torch
     from tqdm import tqdm
 
     from dig_models.garment_model import save_sdf
@@ -284,6 +288,7 @@ def register_train(tsub) -> None:
 
 
 def run_train_sdf(args) -> int:
+    import torch
     from dig_models.garment_model import SHIPPED_DIR
 
     torch.set_num_threads(max(1, args.threads))

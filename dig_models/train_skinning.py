@@ -32,8 +32,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
+from dig_models.lazy import no_grad
 from dig_models.train_sdf import DEFAULT_DATA, atomic_torch_save, load_checkpoint, train_sequences
 
 
@@ -122,6 +122,7 @@ class _Trainer:
 
     def __init__(self, run_dir: Path, ids: list[str], cfg, modules: dict, opt, sched, resume: bool, desc: str,
                  progress: bool, stop_at: int | None = None, time_limit: float | None = None):
+        import torch
         from tqdm import tqdm
 
         self.stop_at, self.time_limit, self.t_call = stop_at, time_limit, time.time()
@@ -155,6 +156,7 @@ class _Trainer:
             (self.time_limit is not None and time.time() - self.t_call > self.time_limit)
 
     def save(self) -> None:
+        import torch
         atomic_torch_save({"modules": {k: m.state_dict() for k, m in self.modules.items()},
                            "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
                            "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
@@ -182,6 +184,7 @@ class _Trainer:
 
 
 def _schedule(opt, steps: int):
+    import torch
     return torch.optim.lr_scheduler.MultiStepLR(opt, [int(0.6 * steps), int(0.85 * steps)], 0.5)
 
 
@@ -199,6 +202,7 @@ def _skinning_config(body, blend: BlendTrainConfig, deform: DeformTrainConfig | 
 def train_blend(cfg: BlendTrainConfig, data_dir, run_dir, out, body, resume: bool = False, progress: bool = True,
                 command: str = "", stop_at: int | None = None, time_limit: float | None = None) -> dict:
     """Train w(x) with KL to w̄(x); write a skinning file without Δx_θ to ``out``."""
+    import torch
     from dig_models.garment_model import save_skinning
     from dig_models.losses import skinning_kl
     from dig_models.skinning import GarmentSkinning
@@ -250,9 +254,10 @@ class _SeqData:
     pairs: torch.Tensor        # (Q, 2) shell indices (outer, inner) of L_order
 
 
-@torch.no_grad()
+@no_grad
 def prepare_sequence(seq: dict, model, body, canonical_query, cfg: DeformTrainConfig, split_train: bool = True) -> _SeqData:
     """Load one sequence and precompute its canonical-point quantities with the frozen w(x)."""
+    import torch
     from scipy.spatial import cKDTree
 
     from data.formats import load_sequence
@@ -292,6 +297,7 @@ def prepare_sequence(seq: dict, model, body, canonical_query, cfg: DeformTrainCo
 def deform_step_loss(model, body, posed_query, sd: _SeqData, frames: torch.Tensor, cfg: DeformTrainConfig,
                      rng: np.random.Generator) -> dict[str, torch.Tensor]:
     """The loss of Eq. 11 on some frames of one sequence."""
+    import torch
     from dig_models.body.lbs import linear_blend_skinning
     from dig_models.losses import deform_loss, interp_loss, order_loss
 
@@ -332,6 +338,7 @@ def train_deform(cfg: DeformTrainConfig, data_dir, run_dir, out, blend_path, bod
                  progress: bool = True, command: str = "", stop_at: int | None = None,
                  time_limit: float | None = None) -> dict:
     """Train Δx_θ with w(x) from ``blend_path`` frozen; write the full skinning file to ``out``."""
+    import torch
     from tqdm import tqdm
 
     from data.mesh_queries import MeshQuery
@@ -411,6 +418,7 @@ def _cmd(args, name: str, extra: list[str]) -> str:
 
 
 def run_train_blend(args) -> int:
+    import torch
     from dig_models.body import load_body_model
 
     torch.set_num_threads(max(1, args.threads))
@@ -425,6 +433,7 @@ def run_train_blend(args) -> int:
 
 
 def run_train_deform(args) -> int:
+    import torch
     from dig_models.body import load_body_model
     from dig_models.garment_model import SHIPPED_DIR
 
