@@ -34,8 +34,10 @@ class SkinTargetConfig:
         top_k: stored body vertices per point. (Default: 24)
         n_template: garment template vertices used as points (a random subset when the
             template has more). (Default: 5000)
-        n_surface: points on the pre-processed shell M_clean. (Default: 5000)
-        n_near: points near M_clean, Gaussian σ = ``near_sigma``. (Default: 5000)
+        n_surface: points on the pre-processed shell M_clean. (Default: 3000)
+        n_near: points near M_clean, Gaussian σ = ``near_sigma``. (Default: 3000; with the
+            template's ~4k vertices a garment gets ~10k points, whose N = 1000 closest-point
+            queries each are most of `dig preprocess`'s time)
         near_sigma: (Default: 0.02)
         chunk: points per batched query. (Default: 256)
         seed: (Default: 0)
@@ -44,8 +46,8 @@ class SkinTargetConfig:
     n_samples: int = 1000
     top_k: int = 24
     n_template: int = 5000
-    n_surface: int = 5000
-    n_near: int = 5000
+    n_surface: int = 3000
+    n_near: int = 3000
     near_sigma: float = 0.02
     chunk: int = 256
     seed: int = 0
