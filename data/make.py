@@ -34,7 +34,8 @@ from data.cloth3d import neutral_shape
 from data.garments import (LOWER_FAMILIES, UPPER_FAMILIES, belt_vertices, canonical_body, make_garment,
                            params_to_json, sample_params, shaped_canonical_body)
 
-RESUME_DEFAULTS = {"drape": ("max_distance",)}
+# settings added after a folder was started that leave its complete sequences as they are
+RESUME_DEFAULTS = {"drape": ("max_distance",), "make": ("min_frames",)}
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "datasets" / "dig_default"
 
 
@@ -49,6 +50,8 @@ class MakeConfig:
         seed: master seed.
         motion: 'cmu' (key poses of the CMU corpus, slerp-interpolated) or 'procedural'.
         keyposes: key poses per CMU motion.
+        min_frames: a sequence that records fewer frames (too many dropped) is simulated again on
+            another motion (derived seed), up to 3 tries; the try with the most frames is kept.
     """
 
     n_upper: int = 24
@@ -60,6 +63,7 @@ class MakeConfig:
     seed: int = 0
     motion: str = "cmu"
     keyposes: int = 3
+    min_frames: int = 40
 
     def __post_init__(self):
         if self.motion not in ("cmu", "procedural"):
@@ -167,12 +171,18 @@ def _make_one(entry: dict, cfg: MakeConfig, body, corpora, drape_cfg: DrapeConfi
             err = e
     if params is None:
         raise RuntimeError(f"sequence {entry['id']}: no valid garment after 5 draws ({err})")
-    poses, motion_info = motion_for(entry, cfg, body, corpora)
-    total = drape_cfg.settle_frames + len(poses)
-    if bar is not None:
-        bar.reset(total=total)
-    res = drape_sequence(v, f, body, betas, poses, drape_cfg, progress=(lambda k: bar.update(1)) if bar else None,
-                         pinned=belt_vertices(v, f, params), start_betas=betas)
+    res = None
+    for attempt in range(3):
+        e = entry if attempt == 0 else {**entry, "motion_seed": entry["motion_seed"] + 1_000_000 * attempt}
+        poses_k, info_k = motion_for(e, cfg, body, corpora)
+        if bar is not None:
+            bar.reset(total=drape_cfg.settle_frames + len(poses_k))
+        r = drape_sequence(v, f, body, betas, poses_k, drape_cfg, progress=(lambda k: bar.update(1)) if bar else None,
+                           pinned=belt_vertices(v, f, params), start_betas=betas)
+        if res is None or len(r.frame_index) > len(res.frame_index):
+            res, poses, motion_info = r, poses_k, {**info_k, "attempt": attempt}
+        if len(res.frame_index) >= min(cfg.min_frames, cfg.frames):
+            break
     v = neutral_shape(v, f, shaped.vertices, canonical_body().vertices).astype(np.float32)
     frames = {"garment_vertices": res.garment_vertices, "betas": res.betas, "pose": res.pose,
               "transl": res.transl, "frame_index": res.frame_index}
