@@ -108,7 +108,7 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
         sl = slice(frame, frame + 1)
         fr = render_frame(body, torch.as_tensor(f["betas"][sl]), torch.as_tensor(f["pose"][sl]),
                           torch.as_tensor(f["transl"][sl]), {garment: (f["garment_vertices"][frame], seq.template_faces)},
-                          camera, distance=2.8)
+                          camera)
         save_frame(fr, item)
         truth = dict(np.load(item / "truth.npz"))
         _atomic_json(item / "init_perturbed.json", perturbed_init(truth, seed + k))

@@ -50,11 +50,12 @@ class SyntheticFrame:
     transl: torch.Tensor
 
 
-def to_camera_frame(pose: torch.Tensor, transl: torch.Tensor, distance: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Body parameters placing the body ``distance`` metres in front of the camera, and the
-    rigid map (R, t) applied to world points: p_cam = R p + t."""
+def to_camera_frame(pose: torch.Tensor, transl: torch.Tensor, distance: float,
+                    offset: tuple[float, float] = (0.0, 0.0)) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Body parameters placing the body ``distance`` metres in front of the camera (shifted by
+    ``offset`` in camera x, y), and the rigid map (R, t) applied to world points: p_cam = R p + t."""
     r = roma.rotvec_to_rotmat(torch.tensor(CAMERA_FLIP, dtype=pose.dtype))
-    t = torch.tensor([0.0, 0.0, distance], dtype=pose.dtype)
+    t = torch.tensor([offset[0], offset[1], distance], dtype=pose.dtype)
     new_pose = pose.clone()
     new_pose[:, 0] = roma.rotmat_to_rotvec(r @ roma.rotvec_to_rotmat(pose[:, 0]))
     return new_pose, transl @ r.T + t, r, t
@@ -96,9 +97,26 @@ def openpose_json(out: BodyOutput, body: BodyModel, camera: Camera, confidence: 
 
 def render_frame(body: BodyModel, betas: torch.Tensor, pose: torch.Tensor, transl: torch.Tensor,
                  garments_world: dict[str, tuple[np.ndarray, np.ndarray]], camera: Camera,
-                 distance: float = 2.6, spp: int = 64) -> SyntheticFrame:
-    """Render one draped frame (world = the body model's frame) as fitting input."""
-    pose_c, transl_c, r, t = to_camera_frame(pose.float(), transl.float(), distance)
+                 distance: float | None = None, spp: int = 64, fill: float = 0.85) -> SyntheticFrame:
+    """Render one draped frame (world = the body model's frame) as fitting input.
+
+    ``distance`` None frames the person: centred, its bounding box (body and garments) filling
+    ``fill`` of the image's height or width, whichever binds first."""
+    offset = (0.0, 0.0)
+    if distance is None:
+        r0 = roma.rotvec_to_rotmat(torch.tensor(CAMERA_FLIP, dtype=torch.float32))
+        with torch.no_grad():
+            pts = [body(betas.float(), pose.float(), transl.float()).vertices[0]]
+        pts += [torch.as_tensor(v, dtype=torch.float32) for v, _ in garments_world.values()]
+        p = torch.cat(pts) @ r0.T
+        lo, hi = p.min(0).values, p.max(0).values
+        c = 0.5 * (lo + hi)
+        depth = float((hi - lo)[2]) / 2  # the near side is closer than the centre
+        distance = depth + max(camera.fy * float(hi[1] - lo[1]) / (fill * camera.height),
+                               camera.fx * float(hi[0] - lo[0]) / (fill * camera.width))
+        offset = (float(-c[0]) + (camera.cx - camera.width / 2) * distance / camera.fx,
+                  float(-c[1]) + (camera.cy - camera.height / 2) * distance / camera.fy)
+    pose_c, transl_c, r, t = to_camera_frame(pose.float(), transl.float(), distance, offset)
     with torch.no_grad():
         out = body(betas.float(), pose_c, transl_c)
     garments = {k: (torch.as_tensor(v, dtype=torch.float32) @ r.T + t, torch.as_tensor(f, dtype=torch.int64))
@@ -127,7 +145,7 @@ def save_frame(frame: SyntheticFrame, folder: str | Path) -> None:
 
 
 def make_example(data: str | Path, sequence: str, frame: int, out: str | Path, resolution: int = 256,
-                 distance: float = 2.8, add_garment: str | None = None) -> SyntheticFrame:
+                 distance: float | None = None, add_garment: str | None = None) -> SyntheticFrame:
     """Render frame ``frame`` of ``data/sequence`` into ``out`` as a `dig fit` input.
 
     ``add_garment`` names a second sequence of the other garment class whose canonical
