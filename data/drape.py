@@ -5,9 +5,10 @@ collider whose warp mesh points are replaced and refit every frame; the garment 
 (triangle FEM stretch + dihedral bending) solved with ``SolverVBD``; 8 substeps at 30 fps; soft
 contact ke = 1e4, μ = 0.3. The body-as-particles set-up (VBD self contact) is 100× slower: avoid it.
 
-A sequence is: ``settle_frames`` frames during which the body goes from the canonical mean body
-(β = 0, θ = 0, where the garment was made) to the target shape β and the first pose of the motion,
-then one recorded frame per motion pose. Each recorded frame is checked; frames where the solver
+A sequence is: ``settle_frames`` frames during which the body goes from the canonical pose and the
+shape the garment was made on (``start_betas``, the mean body by default) to the target shape β
+and the first pose of the motion, then one recorded frame per motion pose. Each substep the cloth
+is first carried by the body's blended bone motion (``DrapeConfig.carry``), then simulated. Each recorded frame is checked; frames where the solver
 blew up (NaN, an edge stretched beyond ``max_stretch``), where more than ``max_inside`` of the
 garment vertices are inside the posed body, or where a vertex is farther than ``max_distance``
 from it are dropped and counted by reason.
@@ -186,8 +187,7 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
     with torch.no_grad():
         bo = body(all_b, all_p, torch.zeros(len(all_b), 3))
         body_verts = bo.vertices.numpy().astype(np.float32)
-        rest_out = body(b0[None])
-        rest = rest_out.vertices[0].numpy().astype(np.float32)
+        rest = body(b0[None]).vertices[0].numpy().astype(np.float32)
         pin = np.zeros(len(template_vertices), bool) if pinned is None else np.asarray(pinned, bool)
         pin_idx = np.flatnonzero(pin)
         from scipy.spatial import cKDTree

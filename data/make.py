@@ -256,8 +256,6 @@ def make_dataset(out: str | Path = DEFAULT_OUT, cfg: MakeConfig = CONFIGS["defau
     entries = plan(cfg)
     for stale in out.glob(".tmp_*"):  # half-written sequences of an interrupted run
         shutil.rmtree(stale)
-    body = load_body_model("anny")
-    corpora = _cmu_corpora(body) if cfg.motion == "cmu" else None
 
     def index_entries() -> list[dict]:
         done = []
@@ -292,6 +290,8 @@ def make_dataset(out: str | Path = DEFAULT_OUT, cfg: MakeConfig = CONFIGS["defau
             for seq_id, m in tqdm(pool.imap_unordered(_worker_make, jobs), total=len(todo), desc="sequences", unit="seq"):
                 commit(seq_id, m)
     else:
+        body = load_body_model("anny")  # the workers load their own
+        corpora = _cmu_corpora(body) if cfg.motion == "cmu" else None
         frames_bar = tqdm(total=1, desc="frames", unit="frame", position=1, leave=False)
         for e in tqdm(todo, desc="sequences", unit="seq", position=0):
             seq = _make_one(e, cfg, body, corpora, drape_cfg, bar=frames_bar)

@@ -48,3 +48,16 @@ def test_label_map_and_keypoints(anny_body, tmp_path):
     xy = np.round(kp.xy).astype(int)
     inside = [(lab[y, x] > 0) for x, y in xy if 0 <= x < 128 and 0 <= y < 128]
     assert len(inside) == 14 and np.mean(inside) > 0.8  # joints project onto the person
+
+
+def test_auto_framing_keeps_an_adult_in_the_image(anny_body):
+    # distance=None centres the person and fits its box to 85 % of the image (a fixed 2.8 m cut
+    # an adult's head and feet off at f = 2 × width)
+    body = anny_body
+    cam = Camera(256.0, 256.0, 64.0, 64.0, 128, 128)
+    betas = torch.tensor([[0.0, 1.1, 0.0, 0.5, 1.0, 0.0]])  # a tall adult
+    fr = render_frame(body, betas, torch.zeros(1, 31, 3), torch.zeros(1, 3), {}, cam, spp=4)
+    ys, xs = np.nonzero(fr.labels > 0)
+    assert ys.min() > 0 and ys.max() < 127 and xs.min() > 0 and xs.max() < 127  # nothing cut off
+    assert 0.75 * 128 < ys.max() - ys.min() + 1 <= 0.9 * 128  # fills ~85 % of the height
+    assert abs(0.5 * (ys.min() + ys.max()) - 64) < 4  # centred
