@@ -17,6 +17,10 @@ Tables (per garment class, each only when its weights exist):
   codes) draped on TEST EASY frames by both methods: CD / NC to the recorded garment, IR.
 * **order** (supplementary Table): ours vs the model trained without L_order, TEST EASY.
 
+The deform and deform-sdf tables carry one row beyond the paper's, "ours + collision step":
+our draping followed by :mod:`dig_models.collision` (points inside the posed body pushed out),
+which is what ``dig fit`` uses by default; the "ours" rows are M_G alone.
+
 Weights: the shipped (or ``--weights``) ``{class}_sdf`` / ``{class}_skinning`` files, ablation
 files from the run folders of ``dig train`` (``runs/sdf_CLASS_VARIANT``, ``runs/deform_CLASS_ablation``).
 """
@@ -120,7 +124,11 @@ def _frames(seq: dict, split: str, max_frames: int):
 
 
 def _drape(method, body, points: torch.Tensor, fr: dict, b: int):
-    """(V, 3) canonical points → (V, 3) on frame b, and the posed body (Vb, 3)."""
+    """(V, 3) canonical points → (V, 3) on frame b, and the posed body (Vb, 3).
+
+    ``method``: ``'baseline'``, or (model, inputs, collision) with ``collision`` True to push
+    the draped points out of the body (:mod:`dig_models.collision`)."""
+    from dig_models.collision import push_out
     from dig_models.skinning import closest_vertex_skinning
 
     betas, pose, transl = fr["betas"][b:b + 1], fr["pose"][b:b + 1], fr["transl"][b:b + 1]
@@ -129,9 +137,27 @@ def _drape(method, body, points: torch.Tensor, fr: dict, b: int):
         if method == "baseline":
             posed = closest_vertex_skinning(body, points, betas, bo)[0]
         else:
-            model, inputs = method
+            model, inputs, collision = method
             posed = model(body, inputs, betas, pose, body_out=bo)[0]
+            if collision:
+                posed = push_out(posed, bo.vertices[0], body.faces)
     return posed.numpy(), bo.vertices[0].numpy()
+
+
+def _prepare(m, body, x: torch.Tensor, cache: dict):
+    """A method of the tables — ``'baseline'``, a model, or ``('collision', model)`` — ready for
+    :func:`_drape`; a model's per-point inputs are computed once per garment (``cache``)."""
+    if m == "baseline":
+        return m
+    collision = isinstance(m, tuple)
+    model = m[1] if collision else m
+    if id(model) not in cache:
+        with torch.no_grad():
+            cache[id(model)] = model.prepare(body, x)
+    return model, cache[id(model)], collision
+
+
+COLLISION_ROW = "ours + collision step"
 
 
 def deform_table(garment_class: str, seqs: list[dict], split: str, methods: dict, body, max_frames: int,
@@ -149,10 +175,8 @@ def deform_table(garment_class: str, seqs: list[dict], split: str, methods: dict
         sd, fr = _frames(seq, split, max_frames)
         x = torch.from_numpy(np.asarray(sd.template_vertices, np.float32))
         faces = np.asarray(sd.template_faces)
-        prepared = {}
-        for name, m in methods.items():
-            with torch.no_grad():
-                prepared[name] = m if m == "baseline" else (m, m.prepare(body, x))
+        cache: dict = {}
+        prepared = {name: _prepare(m, body, x, cache) for name, m in methods.items()}
         for b in range(len(fr["betas"])):
             gt = fr["garment_vertices"][b].numpy()
             for name, m in prepared.items():
@@ -168,7 +192,7 @@ def deform_table(garment_class: str, seqs: list[dict], split: str, methods: dict
             if ground_truth:
                 rows.setdefault("simulation (ground truth)", []).append(
                     {"ED": 0.0, "NC": 100.0, "IR": interpenetration_ratio(gt, faces, bq)})
-        del prepared
+        del prepared, cache
     return {m: {**_mean(r), "frames": len(r)} for m, r in rows.items() if r}
 
 
@@ -193,15 +217,16 @@ def deform_sdf_table(garment_class: str, data_dir: Path, weights: Path, runs: Pa
         sdf, latents, meta = load_sdf(path)
         ids = [g for g in meta["garment_ids"] if (data_dir / g / "DONE").is_file()]
         ids = ids[:max_garments] if max_garments else ids
-        rows = {"baseline": [], "ours": []}
+        rows = {"baseline": [], "ours": [], "collision": []}
         for gid in tqdm(ids, desc=f"deform-sdf {garment_class} {variant}", disable=not progress, leave=False):
             v, f = _reconstruct(sdf, latents[meta["garment_ids"].index(gid)], garment_class, resolution)
             if len(f) == 0:
                 continue
             sd, fr = _frames(read_sequence_info(data_dir / gid), "easy", max_frames)
             x = torch.from_numpy(v)
-            with torch.no_grad():
-                methods = {"baseline": "baseline", "ours": (skinning, skinning.prepare(body, x))}
+            cache: dict = {}
+            methods = {k: _prepare(m, body, x, cache) for k, m in
+                       (("baseline", "baseline"), ("ours", skinning), ("collision", ("collision", skinning)))}
             for b in range(len(fr["betas"])):
                 gt = fr["garment_vertices"][b].numpy()
                 for name, m in methods.items():
@@ -213,8 +238,8 @@ def deform_sdf_table(garment_class: str, data_dir: Path, weights: Path, runs: Pa
                     rows[name].append({"CD": 1e4 * chamfer_distance(posed, f, gt, sd.template_faces, NC_SAMPLES),
                                        "NC": normal_consistency(posed, f, gt, sd.template_faces, NC_SAMPLES),
                                        "IR": interpenetration_ratio(posed, f, bq)})
-            del methods
-        for name, label in (("baseline", "SMPLicit-style"), ("ours", "ours")):
+            del methods, cache
+        for name, label in (("baseline", "SMPLicit-style"), ("ours", "ours"), ("collision", COLLISION_ROW)):
             if rows[name]:
                 out[f"{label} {tag}"] = {**_mean(rows[name]), "frames": len(rows[name]), "file": str(path)}
     return out
@@ -276,7 +301,7 @@ def evaluate(data_dir: Path, weights: Path, runs: Path, classes: list[str], body
             hard = train_sequences(data_dir, cls, "test_hard", need=())
         except FileNotFoundError as e:
             hard, tab["deform_hard_missing"] = [], str(e)
-        methods = {"SMPLicit-style (closest vertex)": "baseline", "ours": ours}
+        methods = {"SMPLicit-style (closest vertex)": "baseline", "ours": ours, COLLISION_ROW: ("collision", ours)}
         if easy:
             tab["deform_easy"] = deform_table(cls, easy, "easy", methods, body, max_frames, progress, True)
         if hard:

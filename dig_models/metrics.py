@@ -67,8 +67,14 @@ def euclidean_distance(pred_vertices, gt_vertices) -> float:
     return float(1000.0 * np.linalg.norm(p - g, axis=-1).mean())
 
 
-def mean_vertex_error(pred_body_vertices, gt_body_vertices) -> float:
-    """Body MVE (mm): the same measure as ED, on body vertices."""
+def mean_vertex_error(pred_body_vertices, gt_body_vertices, centred: bool = False) -> float:
+    """Body MVE (mm): the same measure as ED, on body vertices.
+
+    ``centred``: both bodies translated to their vertex centroid first — the error of shape and
+    pose alone, without the placement (from one image, depth and size trade off)."""
+    if centred:
+        a, b = _np(pred_body_vertices).astype(np.float64), _np(gt_body_vertices).astype(np.float64)
+        return euclidean_distance(a - a.mean(0), b - b.mean(0))
     return euclidean_distance(pred_body_vertices, gt_body_vertices)
 
 

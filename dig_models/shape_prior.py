@@ -11,7 +11,11 @@ proportions are uniform. The energy therefore combines
   boys' and girls' densities mixed by the gender phenotype (0 = male, 1 = female, as in Anny);
 * ``box``: a quadratic penalty on β beyond logit(0.05) and logit(0.95), so no phenotype
   leaves [0.05, 0.95], where Anny's blend shapes extrapolate;
-* ``gauss``: ‖β‖² / (2 σ²), a weak pull to the mean body (σ = 1.5: phenotypes 0.05…0.95 are ±2σ).
+* ``gauss``: ‖β − β̄‖² / (2 σ²), a weak pull to the typical adult β̄ (age phenotype 0.75,
+  the fit's initial body and the centre of the training bodies; σ = 1.5: phenotypes
+  0.05…0.95 are ±2σ). Centred at β = 0 (age phenotype 0.5, a 13-year-old) it pulled fitted
+  adults younger, i.e. smaller and, to keep their silhouette, nearer the camera: 0.2–0.33 m
+  too near on 4 ``dig eval-synthetic`` items.
 
 Energy per body, (B,); differentiable in β.
 """
@@ -34,12 +38,14 @@ class ShapePriorConfig:
     Attributes:
         low, high: phenotype box. (Default: 0.05, 0.95)
         sigma: std of the Gaussian on β. (Default: 1.5)
+        centre: its mean β̄, one logit per phenotype. (Default: the typical adult, age logit(0.75))
         w_box, w_height, w_gauss: term weights. (Default: 10, 1, 1)
     """
 
     low: float = 0.05
     high: float = 0.95
     sigma: float = 1.5
+    centre: tuple[float, ...] = (0.0, math.log(3.0), 0.0, 0.0, 0.0, 0.0)
     w_box: float = 10.0
     w_height: float = 1.0
     w_gauss: float = 1.0
@@ -109,7 +115,7 @@ class ShapePrior(nn.Module):
         lo, hi = math.log(c.low / (1 - c.low)), math.log(c.high / (1 - c.high))
         box = (torch.relu(lo - betas) ** 2 + torch.relu(betas - hi) ** 2).sum(-1)
         height = -self.height_log_prob(torch.sigmoid(betas))
-        gauss = (betas**2).sum(-1) / (2 * c.sigma**2)
+        gauss = ((betas - betas.new_tensor(c.centre)) ** 2).sum(-1) / (2 * c.sigma**2)
         return {"box": box, "height": height, "gauss": gauss}
 
     def energy(self, betas: torch.Tensor) -> torch.Tensor:

@@ -6,7 +6,7 @@ Held-out (TEST HARD) draped frames are rendered to CIHP label maps + cameras + k
 * ``ours``: body and garment jointly, from a perturbed body initialisation;
 * ``ours_gt_body``: garment only, the ground-truth body fixed;
 * ``baseline``: garment only on the ground-truth body with closest-body-vertex skinning
-  (SMPLicit-style, no learned skinning, no Δx_θ).
+  (SMPLicit-style, no learned skinning, no Δx_θ, no collision step).
 
 Per fit: CD (×10⁻⁴ m²) and NC (%) of the posed garment against the simulated one, IR (%) of
 the garment inside the fitted body, body MVE (mm) and the per-class IoU. Items are resumable:
@@ -65,7 +65,8 @@ def evaluate_fit(out_dir: Path, truth: dict, garment: str, body) -> dict:
     report = json.loads((out_dir / "report.json").read_text())
     bv, _ = load_obj(out_dir / "body.obj")
     res = {"iou": report["iou"], "seconds": report["seconds"].get("total_s"),
-           "mve_mm": mean_vertex_error(bv, truth["body_vertices"])}
+           "mve_mm": mean_vertex_error(bv, truth["body_vertices"]),
+           "mve_centred_mm": mean_vertex_error(bv, truth["body_vertices"], centred=True)}
     gt_v, gt_f = truth[f"{garment}_vertices"], truth[f"{garment}_faces"]
     if (out_dir / f"{garment}.obj").exists():
         gv, gf = load_obj(out_dir / f"{garment}.obj")
@@ -121,6 +122,8 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
                                  keypoints=str(item / "keypoints.json") if variant == "ours" else None,
                                  body_init=str(item / init), garments=garment)
             vcfg = cfg if variant == "ours" else replace(cfg, optimise_body=False)
+            if variant == "baseline":  # SMPLicit has no collision step
+                vcfg = replace(vcfg, collision_margin=0.0)
             fit_dir = item / f"fit_{variant}"
             run_fit(inputs, str(fit_dir), vcfg, skinning="closest" if variant == "baseline" else "learned",
                     show_progress=False)
@@ -131,6 +134,7 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
         with torch.no_grad():
             v0 = body(torch.tensor([init["betas"]]), torch.tensor([init["pose"]]), torch.tensor([init["transl"]])).vertices[0]
         rec["init_mve_mm"] = mean_vertex_error(v0, truth["body_vertices"])
+        rec["init_mve_centred_mm"] = mean_vertex_error(v0, truth["body_vertices"], centred=True)
         _atomic_json(done, rec)
         results.append(rec)
     summary = summarise(results)
@@ -148,7 +152,7 @@ def summarise(results: list[dict]) -> dict:
             if not rows:
                 continue
             d = {}
-            for key in ("cd_1e4", "nc", "ir", "mve_mm", "seconds"):
+            for key in ("cd_1e4", "nc", "ir", "mve_mm", "mve_centred_mm", "seconds"):
                 vals = [r[key] for r in rows if r.get(key) is not None]
                 if vals:
                     d[key] = float(np.mean(vals))
@@ -156,22 +160,24 @@ def summarise(results: list[dict]) -> dict:
             d["mean_iou"] = float(np.mean(ious)) if ious else None
             d["n"] = len(rows)
             out[f"{variant}/{garment}"] = d
-    inits = [r["init_mve_mm"] for r in results if "init_mve_mm" in r]
-    out["init_mve_mm"] = float(np.mean(inits)) if inits else None
+    for key in ("init_mve_mm", "init_mve_centred_mm"):
+        inits = [r[key] for r in results if key in r]
+        out[key] = float(np.mean(inits)) if inits else None
     return out
 
 
 def table_markdown(summary: dict, n: int) -> str:
     lines = [f"# dig eval-synthetic ({n} items)", "",
-             "| method / garment | CD (×10⁻⁴) | NC (%) | IR (%) | body MVE (mm) | mean IoU | s / fit | n |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| method / garment | CD (×10⁻⁴) | NC (%) | IR (%) | body MVE (mm) | centred MVE (mm) | mean IoU | s / fit | n |",
+             "|---|---|---|---|---|---|---|---|---|"]
     fmt = lambda v, p=2: "–" if v is None else f"{v:.{p}f}"  # noqa: E731
     for key, d in summary.items():
         if not isinstance(d, dict):
             continue
         lines.append(f"| {key} | {fmt(d.get('cd_1e4'))} | {fmt(d.get('nc'), 1)} | {fmt(d.get('ir'))} | "
-                     f"{fmt(d.get('mve_mm'), 1)} | {fmt(d.get('mean_iou'), 3)} | {fmt(d.get('seconds'), 1)} | {d['n']} |")
-    lines += ["", f"Initial (perturbed) body MVE: {fmt(summary.get('init_mve_mm'), 1)} mm.", ""]
+                     f"{fmt(d.get('mve_mm'), 1)} | {fmt(d.get('mve_centred_mm'), 1)} | {fmt(d.get('mean_iou'), 3)} | {fmt(d.get('seconds'), 1)} | {d['n']} |")
+    lines += ["", f"Initial (perturbed) body MVE: {fmt(summary.get('init_mve_mm'), 1)} mm, centred "
+              f"{fmt(summary.get('init_mve_centred_mm'), 1)} mm (both bodies moved to their vertex centroid).", ""]
     return "\n".join(lines)
 
 

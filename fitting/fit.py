@@ -126,6 +126,10 @@ class FitConfig:
             when this exceeds ~0.02. (Default: 0.005)
         interpenetration_body_grad: the penalty also moves the body (it shrinks under its
             clothes), not only the garments. (Default: True)
+        collision_margin: after draping, garment points inside the fitted body or nearer to it
+            than this (m) are pushed out to it (:mod:`dig_models.collision`), in every
+            iteration of the garment stage and in the meshes written out; 0: off (M_G alone, as
+            in the paper). (Default: 0.004)
         lazy_sdf: evaluate the garment SDF only in the backward pass and only at vertices whose
             gradient is non-zero (:func:`lazy_surface`); False: at every vertex in the forward
             pass (:func:`dig_models.meshing.differentiable_surface`). (Default: True)
@@ -165,6 +169,7 @@ class FitConfig:
     w_interpenetration: float = 0.0
     interpenetration_margin: float = 0.005
     interpenetration_body_grad: bool = True
+    collision_margin: float = 0.004
     lazy_sdf: bool = True
     torch_threads: int = 1
     extraction_threads: int = 1
@@ -344,10 +349,15 @@ class Fitter:
         # re-extractions while fitting: never finer than the final one
         self.fit_meshing = _meshing(min(config.fit_mc_resolution or config.mc_resolution, config.mc_resolution))
         self._body_query = None
+        self._collider = None
+        if config.collision_margin > 0:
+            from dig_models.collision import BodyCollider
+
+            self._collider = BodyCollider(body.faces, config.collision_margin)
         self.history: list[dict[str, float]] = []
         self.seconds: dict[str, float] = {}
         self.timing = {"marching_cubes": 0.0, "skinning_mlps": 0.0, "sdf": 0.0, "body": 0.0, "render": 0.0,
-                       "backward": 0.0, "interp": 0.0}
+                       "backward": 0.0, "interp": 0.0, "collision": 0.0}
         self.progress = progress
         self._kp_index = None
         if keypoints is not None:
@@ -465,12 +475,18 @@ class Fitter:
         meshes = [MeshInput(self._to_camera(out.vertices[0]), self.body.faces, LABEL_OF["body"])]
         posed = {}
         if stage in ("garments", "final"):
+            if self._collider is not None:
+                self._collider.update(out.vertices[0])
             for name, g in self.garments.items():
                 if g.vertices is None:
                     continue
                 x = self._garment_points(g, with_latent_grad=True)
                 v = drape(self.body, g.inputs, p.betas, p.pose, out, x,
                           g.model.skinning.pose_displacement if g.model.skinning is not None else None)[0]
+                if self._collider is not None:
+                    t = time.perf_counter()
+                    v = self._collider.push(v)
+                    self.timing["collision"] += time.perf_counter() - t
                 posed[name] = v
                 meshes.append(MeshInput(self._to_camera(v), g.faces, LABEL_OF[name]))
         if not render:

@@ -134,6 +134,10 @@ def _cmd_fit(args) -> int:
     if args.resolution < 16:
         raise ValueError(f"--resolution must be >= 16 pixels, got {args.resolution}")
     cfg = replace(cfg, seed=args.seed, resolution=args.resolution)
+    if args.collision_margin is not None:
+        if not args.collision_margin >= 0:
+            raise ValueError(f"--collision-margin must be >= 0 metres, got {args.collision_margin}")
+        cfg = replace(cfg, collision_margin=args.collision_margin)
     result = run_fit(inputs, args.out, cfg, args.body, args.device, args.weights, args.skinning)
     ious = ", ".join(f"{k} {v:.3f}" for k, v in result.iou.items())
     print(f"dig fit: {args.out}: IoU {ious}; {result.seconds['total_s']:.1f} s "
@@ -163,5 +167,8 @@ def register(sub) -> None:
     p.add_argument("--weights", help="folder with {class}_sdf/_skinning.safetensors (default: shipped)")
     p.add_argument("--skinning", default="learned", choices=("learned", "closest"),
                    help="learned skinning field, or the closest-body-vertex baseline")
+    p.add_argument("--collision-margin", type=float, default=None,
+                   help="push draped garment points out of the body to this clearance, metres; 0: off "
+                        "(default: FitConfig.collision_margin, 4 mm)")
     p.add_argument("--overwrite", action="store_true", help="allow a non-empty output folder")
     p.set_defaults(func=_cmd_fit)

@@ -63,13 +63,15 @@ def test_eval_models_prints_every_table(setup, anny_body, capsys):
     t = res["classes"]["upper"]
     assert set(t["recon"]) == {"w/o proc, w/o L_grad", "w/o L_grad", "full"}
     assert t["deform_hard"]["ours"]["frames"] == 10 and t["deform_easy"]["ours"]["frames"] == 1
-    assert set(t["deform_sdf"]) == {"SMPLicit-style w/o proc", "SMPLicit-style w/ proc", "ours w/o proc", "ours w/ proc"}
+    assert set(t["deform_sdf"]) == {"SMPLicit-style w/o proc", "SMPLicit-style w/ proc", "ours w/o proc", "ours w/ proc",
+                                    "ours + collision step w/o proc", "ours + collision step w/ proc"}
     assert len(t["order"]) == 2
     for table in ("deform_easy", "deform_hard"):
         gt = t[table].pop("simulation (ground truth)")
         assert gt["ED"] == 0 and 0 <= gt["IR"] <= 100
         for row in t[table].values():
             assert 0 <= row["IR"] <= 100 and 0 < row["NC"] <= 100 and row["ED"] > 0
+        assert t[table]["ours + collision step"]["IR"] <= t[table]["ours"]["IR"]
     # known answer: the baseline reproduces the frames up to the ripple the dataset added
     hard = data / "test_hard_upper_001_tube"
     ed = _expected_baseline_ed(hard, anny_body, slice(0, 10))

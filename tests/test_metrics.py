@@ -34,6 +34,9 @@ def test_euclidean_and_mve():
     v = np.zeros((10, 3))
     assert euclidean_distance(v + [0.003, 0.004, 0.0], v) == pytest.approx(5.0)
     assert mean_vertex_error(v, v) == 0.0
+    w = np.random.default_rng(0).normal(size=(10, 3))
+    assert mean_vertex_error(w + [0.1, 0.0, 0.0], w) == pytest.approx(100.0)
+    assert mean_vertex_error(w + [0.1, 0.0, 0.0], w, centred=True) == pytest.approx(0.0, abs=1e-9)
     with pytest.raises(ValueError, match="topology"):
         euclidean_distance(v[:5], v)
 

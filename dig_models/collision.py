@@ -1,0 +1,77 @@
+"""Collision post-processing of draped garments: push points inside the body out of it.
+
+The learned pose displacement Δx_θ is one field per garment class, so on a garment or a
+pose it has not seen it can move cloth into the body (TEST HARD IR 24 % with the learned
+draping alone, see MODEL_CARD.md). Draping methods commonly finish with a collision step;
+this is ours, applied after M_G (it is not part of the paper's Eq. 6):
+
+    x' = x + max(0, m − d(x)) n(x)
+
+d the posed body's signed distance (negative inside), n the outward normal of the closest
+body triangle, m a margin. Points already farther than m outside do not move. The closest
+triangle and the sign are found without gradient (warp BVH, winding number); x' is then
+differentiable w.r.t. x and the body vertices spanning the triangle, so an image fit keeps
+its gradients: a pushed point moves with the body surface and the loss cannot pull it back
+in.
+"""
+from __future__ import annotations
+
+import torch
+
+from data.mesh_queries import MeshQuery
+
+DEFAULT_MARGIN = 0.004  # metres: a face centroid between two pushed vertices stays outside on curved skin
+
+
+class BodyCollider:
+    """A posed body to push garment points out of; refit it with :meth:`update` per pose.
+
+    Args:
+        faces: (F, 3) body triangles (outward oriented).
+        margin: clearance m in metres. (Default: 4 mm)
+        max_distance: points farther than this from the body are left alone unsearched. (Default: 0.3)
+    """
+
+    def __init__(self, faces: torch.Tensor, margin: float = DEFAULT_MARGIN, max_distance: float = 0.3):
+        self.faces = torch.as_tensor(faces, dtype=torch.long)
+        self.margin, self.max_distance = float(margin), float(max_distance)
+        self._query: MeshQuery | None = None
+        self.vertices: torch.Tensor | None = None
+
+    def update(self, vertices: torch.Tensor) -> "BodyCollider":
+        """Use the body's (V, 3) posed vertices (kept with their graph for the gradients)."""
+        if self._query is None:
+            self._query = MeshQuery(vertices.detach(), self.faces)
+        else:
+            self._query.update(vertices.detach())
+        self.vertices = vertices
+        return self
+
+    def push(self, points: torch.Tensor) -> torch.Tensor:
+        """(N, 3) garment points → (N, 3) with the points within ``margin`` of the body (or
+        inside it) moved out along the closest triangle's normal to ``margin``.
+
+        Where body parts overlap (an arm pressed into the torso) a pushed point can still be
+        inside the other part; pushing again made it worse (TEST EASY IR 3.1 → 6.0 % with 3
+        passes: points bounce between the parts), so there is one pass."""
+        if self.vertices is None:
+            raise RuntimeError("BodyCollider.push before update(body vertices)")
+        if points.shape[0] == 0:
+            return points
+        q = self._query.closest(points.detach(), max_dist=self.max_distance, sign="winding")
+        found = torch.from_numpy(q.face >= 0).to(points.device)
+        face = torch.from_numpy(q.face).clamp_min(0).to(points.device)
+        tri = self.vertices[self.faces[face]]                                   # (N, 3, 3)
+        bary = torch.from_numpy(q.bary).to(points)
+        p = (bary[..., None] * tri).sum(1)
+        n = torch.nn.functional.normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), dim=-1)
+        sign = torch.from_numpy(q.sign).to(points)
+        d = sign * ((points - p) ** 2).sum(-1).add(1e-12).sqrt()
+        depth = torch.relu(self.margin - d) * found
+        return points + depth[:, None] * n
+
+
+def push_out(points: torch.Tensor, body_vertices: torch.Tensor, body_faces: torch.Tensor,
+             margin: float = DEFAULT_MARGIN) -> torch.Tensor:
+    """One-off :meth:`BodyCollider.push` of (N, 3) points against a posed body (V, 3)."""
+    return BodyCollider(body_faces, margin).update(body_vertices).push(points)

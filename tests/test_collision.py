@@ -1,0 +1,48 @@
+"""The collision step: points inside a closed body end at the margin outside it; others stay."""
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from dig_models.collision import BodyCollider, push_out
+
+
+def _sphere(r=0.3):
+    m = trimesh.creation.icosphere(subdivisions=5, radius=r)
+    return torch.tensor(m.vertices, dtype=torch.float32), torch.tensor(m.faces, dtype=torch.long)
+
+
+def _directions(n, seed=0):
+    d = np.random.default_rng(seed).normal(size=(n, 3))
+    return torch.tensor(d / np.linalg.norm(d, axis=1, keepdims=True), dtype=torch.float32)
+
+
+def test_inside_points_end_at_the_margin_outside_points_stay():
+    v, f = _sphere(0.3)
+    d = _directions(200)
+    inside, near, far = 0.2 * d, 0.302 * d, 0.4 * d
+    out = push_out(torch.cat([inside, near, far]), v, f, margin=0.004)
+    r = out.norm(dim=-1)
+    # the faceted sphere's faces are up to ~0.2 mm inside the 0.3 m circumsphere
+    assert r[:400].numpy() == pytest.approx(0.304, abs=4e-4)
+    assert torch.equal(out[400:], far)
+
+
+def test_push_is_differentiable_in_points_and_body():
+    v, f = _sphere(0.3)
+    v = v.clone().requires_grad_(True)
+    x = (0.25 * _directions(5, 1)).requires_grad_(True)
+    out = BodyCollider(f, 0.004).update(v).push(x)
+    # a pushed point lies on the offset surface: its radial coordinate no longer follows x,
+    # and it follows the body outwards when the body grows
+    (out.norm(dim=-1).sum()).backward()
+    radial = (x.grad * x.detach() / x.detach().norm(dim=-1, keepdim=True)).sum(-1)
+    assert radial.abs().max() < 1e-3
+    grow = (v.grad * v.detach() / v.detach().norm(dim=-1, keepdim=True)).sum()
+    assert grow == pytest.approx(5.0, rel=0.02)   # each of the 5 points moves 1:1 with the surface
+
+
+def test_push_before_update_is_an_error():
+    _, f = _sphere()
+    with pytest.raises(RuntimeError, match="update"):
+        BodyCollider(f).push(torch.zeros(3, 3))
