@@ -9,7 +9,11 @@ this is ours, applied after M_G (it is not part of the paper's Eq. 6):
 
 d the posed body's signed distance (negative inside), n the outward normal of the closest
 body triangle, m a margin. Points already farther than m outside do not move. The closest
-triangle and the sign are found without gradient (warp BVH, winding number); x' is then
+triangle and the sign are found without gradient (warp BVH; the sign from the closest
+triangle's pseudo-normal, which is what the push follows: where body parts overlap the
+winding number calls a point inside the other part, and pushing it along the closest
+triangle then does not get it out — TEST EASY IR 2.4 % with this sign, 3.1 % with the
+winding number, and 3× faster); x' is then
 differentiable w.r.t. x and the body vertices spanning the triangle, so an image fit keeps
 its gradients: a pushed point moves with the body surface and the loss cannot pull it back
 in.
@@ -58,7 +62,7 @@ class BodyCollider:
             raise RuntimeError("BodyCollider.push before update(body vertices)")
         if points.shape[0] == 0:
             return points
-        q = self._query.closest(points.detach(), max_dist=self.max_distance, sign="winding")
+        q = self._query.closest(points.detach(), max_dist=self.max_distance, sign="normal")
         found = torch.from_numpy(q.face >= 0).to(points.device)
         face = torch.from_numpy(q.face).clamp_min(0).to(points.device)
         tri = self.vertices[self.faces[face]]                                   # (N, 3, 3)

@@ -43,12 +43,16 @@ gain), 1 spp in the garment stage (the backward 33 → 32 s at 256² vs 2 spp at
 noisier body IoU). A render's fixed cost is Mitsuba's scene update after new vertex
 positions, ~1.5 µs per triangle (~75 ms for body + garments), whatever the resolution.
 
-Interpenetration: the garment is a ~2 cm shell (|f| − ε), so IR (:mod:`dig_models.metrics`)
-counts its inner sheet wherever the garment lies within ~2 cm of the skin; it is 4–6 % per
-garment on the example (reported in ``report.json``). The optional penalty
-(``w_interpenetration``) lowered it to 2.3 / 3.1 % at w 0.3 with a 2.5 cm margin, but
-upper/lower IoU fell by ~0.05; larger weights make the garment IoUs collapse, so it is off
-by default.
+Interpenetration: the learned draping alone leaves garments partly inside the body (its
+Δx_θ is one field per garment class, and wrong for an unseen garment or pose), and the
+garment is a ~2 cm shell (|f| − ε) whose inner sheet lies inside wherever the garment is
+within ~2 cm of the skin. So the garment stage drapes and then applies the collision step
+(:mod:`dig_models.collision`, ``collision_margin``): every garment vertex inside the fitted
+body or within 4 mm of it is pushed out along the closest body triangle's normal,
+differentiably, in every iteration and in the meshes written out. On the shipped example
+(the weights of session 2) IR upper fell from 6.8 % to 0.3 % at the same IoUs (±0.03) for
+~5 s per fit. The older penalty (``w_interpenetration``, off by default) trades IoU for IR:
+w 0.3 with a 2.5 cm margin gave IR 2.3 / 3.1 %, but upper/lower IoU fell by ~0.05.
 
 Camera: world = camera frame (OpenCV axes). The body model's y-up frame is brought into it
 by the global orientation, initialised to a half turn about x (upright, facing the camera).
