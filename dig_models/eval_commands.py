@@ -23,5 +23,8 @@ def register(sub) -> None:
     m.add_argument("--resolution", type=int, default=129, help="marching-cubes grid (default 129)")
     m.add_argument("--max-garments", type=int, default=0, help="at most this many garments per table (0 = all)")
     m.add_argument("--max-frames", type=int, default=0, help="at most this many frames per sequence (0 = all)")
+    m.add_argument("--tables", default="all",
+                   help="comma-separated subset of recon, deform_easy, deform_hard, deform_sdf, order (default all); "
+                        "with --out, the other tables of an existing eval_models.json there are kept")
     m.add_argument("--body", default="anny", help="body model spec (default anny)")
     m.set_defaults(func=_run)

@@ -274,17 +274,22 @@ def markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
+TABLES = ("recon", "deform_easy", "deform_hard", "deform_sdf", "order")
+
+
 def evaluate(data_dir: Path, weights: Path, runs: Path, classes: list[str], body, resolution: int = 129,
-             max_garments: int = 0, max_frames: int = 0, progress: bool = True) -> dict:
-    """Every table for every class; missing weights or splits are noted, not fatal."""
+             max_garments: int = 0, max_frames: int = 0, progress: bool = True, tables=TABLES) -> dict:
+    """The ``tables`` (default: every one) for every class; missing weights or splits are noted, not fatal."""
     from dig_models.garment_model import load_skinning
     from dig_models.train_sdf import train_sequences
 
     t0 = time.time()
-    res = {"data": str(data_dir), "weights": str(weights), "resolution": resolution, "classes": {}}
+    res = {"data": str(data_dir), "weights": str(weights), "resolution": resolution, "max_frames": max_frames,
+           "max_garments": max_garments, "classes": {}}
     for cls in classes:
         tab: dict = {}
-        tab["recon"] = recon_table(cls, data_dir, weights, runs, body, resolution, max_garments, progress)
+        if "recon" in tables:
+            tab["recon"] = recon_table(cls, data_dir, weights, runs, body, resolution, max_garments, progress)
         sk_path = weights / f"{cls}_skinning.safetensors"
         if not sk_path.is_file():
             for k in ("deform_easy", "deform_hard", "deform_sdf", "order"):
@@ -302,19 +307,20 @@ def evaluate(data_dir: Path, weights: Path, runs: Path, classes: list[str], body
         except FileNotFoundError as e:
             hard, tab["deform_hard_missing"] = [], str(e)
         methods = {"SMPLicit-style (closest vertex)": "baseline", "ours": ours, COLLISION_ROW: ("collision", ours)}
-        if easy:
+        if easy and "deform_easy" in tables:
             tab["deform_easy"] = deform_table(cls, easy, "easy", methods, body, max_frames, progress, True)
-        if hard:
+        if hard and "deform_hard" in tables:
             tab["deform_hard"] = deform_table(cls, hard, "hard", methods, body, max_frames, progress, True)
-        tab["deform_sdf"] = deform_sdf_table(cls, data_dir, weights, runs, ours, body, resolution, max_garments,
-                                             max_frames, progress)
+        if "deform_sdf" in tables:
+            tab["deform_sdf"] = deform_sdf_table(cls, data_dir, weights, runs, ours, body, resolution, max_garments,
+                                                 max_frames, progress)
         abl = runs / f"deform_{cls}_ablation" / f"{cls}_skinning.safetensors"
-        if abl.is_file() and easy:
+        if "order" in tables and abl.is_file() and easy:
             no_order, meta = load_skinning(abl)
             lo = meta.get("training", {}).get("deform", {}).get("train_config", {}).get("lambda_order")
             tab["order"] = deform_table(cls, easy, "easy", {f"w/o L_order (λ={lo})": no_order, "w/ L_order": ours},
                                         body, max_frames, progress)
-        else:
+        elif "order" in tables:
             tab["order_missing"] = f"{abl} not found (train with `dig train deform --garment {cls} --lambda-order 0`)"
         res["classes"][cls] = tab
     res["seconds"] = round(time.time() - t0, 1)
@@ -341,8 +347,26 @@ def run_eval_models(args) -> int:
     data = Path(args.data)
     if not data.is_dir():
         raise FileNotFoundError(f"{data}: dataset folder not found")
+    tables = TABLES if args.tables == "all" else tuple(t for t in args.tables.split(",") if t)
+    for t in tables:
+        if t not in TABLES:
+            raise ValueError(f"--tables: unknown table {t!r}; expected some of {', '.join(TABLES)}")
     res = evaluate(data, weights_dir(args.weights), Path(args.runs), classes, load_body_model(args.body),
-                   args.resolution, args.max_garments, args.max_frames)
+                   args.resolution, args.max_garments, args.max_frames, tables=tables)
+    old = Path(args.out) / "eval_models.json" if args.out else None
+    if old is not None and old.is_file() and set(tables) != set(TABLES):
+        # keep the tables not recomputed; this run's settings must match the report's
+        prev = json.loads(old.read_text())
+        for k in ("data", "resolution", "max_frames", "max_garments"):
+            if k in prev and prev[k] != res[k]:
+                raise ValueError(f"{old}: made with {k}={prev.get(k)!r}, this run has {res.get(k)!r}; "
+                                 "use another --out or recompute every table")
+        for cls, tab in res["classes"].items():
+            merged = {k: v for k, v in prev["classes"].get(cls, {}).items()
+                      if k.removesuffix("_missing") not in tables}
+            res["classes"][cls] = {**merged, **tab}
+        res["classes"] = {**{c: t for c, t in prev["classes"].items() if c not in res["classes"]}, **res["classes"]}
+        res["seconds"] = round(prev.get("seconds", 0.0) + res["seconds"], 1)
     md = markdown(res)
     print(md)
     if args.out:

@@ -93,3 +93,23 @@ def test_eval_models_notes_missing_weights(setup, capsys):
     assert "not available" in md and "upper_skinning.safetensors not found" in md
     assert main(["eval", "models", "--data", str(root / "nope")]) == 1
     assert main(["eval", "models", "--data", str(data), "--resolution", "30"]) == 1
+
+
+def test_eval_models_tables_subset_merges_into_the_report(setup, capsys):
+    from fitting.cli import main
+
+    data, w, runs, root = setup
+    out = root / "report_subset"
+    args = ["eval", "models", "--data", str(data), "--weights", str(w), "--runs", str(runs), "--out", str(out),
+            "--garment", "upper", "--resolution", "33"]
+    assert main(args + ["--tables", "deform_hard"]) == 0
+    first = json.loads((out / "eval_models.json").read_text())["classes"]["upper"]
+    assert set(first) == {"deform_hard"}
+    assert main(args + ["--tables", "order"]) == 0
+    merged = json.loads((out / "eval_models.json").read_text())["classes"]["upper"]
+    assert set(merged) == {"deform_hard", "order"} and merged["deform_hard"] == first["deform_hard"]
+    capsys.readouterr()
+    assert main(args + ["--tables", "bogus"]) == 1
+    assert "unknown table 'bogus'" in capsys.readouterr().err
+    assert main(args + ["--tables", "order", "--max-frames", "2"]) == 1  # settings differ from the report's
+    assert "max_frames=0" in capsys.readouterr().err
