@@ -76,7 +76,8 @@ def evaluate_fit(out_dir: Path, truth: dict, garment: str, body) -> dict:
     return res
 
 
-def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resolution: int) -> dict:
+def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resolution: int,
+             variants: tuple[str, ...] = VARIANTS) -> dict:
     import torch
     from tqdm import tqdm
 
@@ -116,7 +117,7 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
         _atomic_json(item / "init_truth.json", {"betas": truth["betas"][0].tolist(), "pose": truth["pose"][0].tolist(),
                                                 "transl": truth["transl"][0].tolist()})
         rec = {"item": item.name, "sequence": seq_id, "frame": frame, "garment": garment}
-        for variant in VARIANTS:
+        for variant in variants:
             init = "init_perturbed.json" if variant == "ours" else "init_truth.json"
             inputs = read_inputs(str(item / "seg.png"), "cihp", camera=str(item / "camera.json"),
                                  keypoints=str(item / "keypoints.json") if variant == "ours" else None,
@@ -182,7 +183,11 @@ def table_markdown(summary: dict, n: int) -> str:
 
 
 def _cmd(args) -> int:
-    summary = run_eval(args.n, args.out, args.data, args.iters, args.seed, args.resolution)
+    variants = tuple(v for v in args.variants.split(",") if v)
+    for v in variants:
+        if v not in VARIANTS:
+            raise ValueError(f"--variants: unknown fit {v!r}; expected some of {', '.join(VARIANTS)}")
+    summary = run_eval(args.n, args.out, args.data, args.iters, args.seed, args.resolution, variants)
     print(table_markdown(summary, args.n))
     return 0
 
@@ -213,4 +218,7 @@ def register(sub) -> None:
     p.add_argument("--iters", type=int, help="iterations per fit (default: FitConfig.iters)")
     p.add_argument("--resolution", type=int, default=256, help="rendered label-map size")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--variants", default=",".join(VARIANTS),
+                   help="fits per item, comma-separated (default all: ours, ours_gt_body, baseline); an item's "
+                        "results are written once, so a resumed run keeps the variants it was started with")
     p.set_defaults(func=_cmd)

@@ -130,6 +130,11 @@ class FitConfig:
             when this exceeds ~0.02. (Default: 0.005)
         interpenetration_body_grad: the penalty also moves the body (it shrinks under its
             clothes), not only the garments. (Default: True)
+        body_free_under_garments: in the ``global`` and ``body`` stages, before any garment is
+            fitted, the person-silhouette term ignores the pixels the target labels as garment:
+            the body matches the visible skin and stays inside the person, and is neither pulled
+            to fill loose clothes nor to shrink under them. False: the body alone fills the
+            whole clothed silhouette. (Default: True)
         collision_margin: after draping, garment points inside the fitted body or nearer to it
             than this (m) are pushed out to it (:mod:`dig_models.collision`), in every
             iteration of the garment stage and in the meshes written out; 0: off (M_G alone, as
@@ -173,6 +178,7 @@ class FitConfig:
     w_interpenetration: float = 0.0
     interpenetration_margin: float = 0.005
     interpenetration_body_grad: bool = True
+    body_free_under_garments: bool = True
     collision_margin: float = 0.004
     lazy_sdf: bool = True
     torch_threads: int = 1
@@ -551,6 +557,10 @@ class Fitter:
         # before the garments are fitted, the body alone explains the whole person silhouette
         person_pred = 1.0 - torch.prod(1.0 - masks, dim=-1, keepdim=True)
         person_tgt = target.amax(-1, keepdim=True)
+        if stage != "garments" and self.garments and c.body_free_under_garments:
+            # garments not fitted yet: their pixels say nothing about where the body's surface is
+            keep = 1.0 - target[..., 1:].amax(-1, keepdim=True)
+            person_pred, person_tgt = person_pred * keep, person_tgt * keep
         terms["silhouette"] = c.w_silhouette * soft_iou_loss(person_pred, person_tgt)
         if self._kp_index is not None and c.w_keypoints > 0:
             j = self._to_camera(out.joints[0, self._kp_index])

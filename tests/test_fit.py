@@ -121,6 +121,33 @@ def test_tiny_end_to_end_fit_writes_everything(tmp_path, anny_body, tiny_weights
     assert not any(p.name.startswith(".") for p in tmp_path.iterdir())  # no partial folder left
 
 
+def test_body_stages_ignore_garment_pixels(anny_body, tiny_weights):
+    """Before the garments are fitted, the silhouette term does not care whether the body
+    covers the target's garment pixels (body_free_under_garments), and does otherwise."""
+    from dataclasses import replace
+
+    from dig_models.garment_model import load_garment_model
+
+    pose, transl = upright()
+    target = body_render(anny_body, pose, transl)
+    target[24:40, 26:38, 1] = target[24:40, 26:38, 0]  # an upper garment over the torso
+    target[24:40, 26:38, 0] = 0.0
+    gm = {"upper": load_garment_model("upper", tiny_weights)}
+    for free in (True, False):
+        f = Fitter(anny_body, gm, target, CAM, replace(FitConfig(), body_free_under_garments=free), init={
+            "pose": pose[0].numpy(), "transl": transl[0].numpy()})
+        t = f.coarse_target
+        over = torch.zeros_like(t)
+        over[..., 0] = t.amax(-1)                       # the body fills the clothed silhouette
+        under = over.clone()
+        under[..., 0] *= 1.0 - t[..., 1]                # the body leaves the garment's pixels
+        with torch.no_grad():
+            out = f.body(f.params.betas, f.params.pose, f.params.transl)
+        a = f.loss("body", out, over)[1]["silhouette"]
+        b = f.loss("body", out, under)[1]["silhouette"]
+        assert (a == pytest.approx(b, abs=1e-6)) == free, (free, a, b)
+
+
 def dig(*args, cwd=ROOT):
     return subprocess.run([sys.executable, "-m", "fitting.cli", *args], cwd=cwd, capture_output=True, text=True,
                           timeout=300)
