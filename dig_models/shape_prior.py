@@ -11,13 +11,22 @@ proportions are uniform. The energy therefore combines
   boys' and girls' densities mixed by the gender phenotype (0 = male, 1 = female, as in Anny);
 * ``box``: a quadratic penalty on β beyond logit(0.05) and logit(0.95), so no phenotype
   leaves [0.05, 0.95], where Anny's blend shapes extrapolate;
-* ``gauss``: ‖β − β̄‖² / (2 σ²), a weak pull to the typical adult β̄ (age phenotype 0.75,
-  the fit's initial body and the centre of the training bodies; σ = 1.5: phenotypes
-  0.05…0.95 are ±2σ). Centred at β = 0 (age phenotype 0.5, a 13-year-old) it pulled fitted
+* ``gauss``: ‖β − β̄‖² / (2 σ²), a pull to the typical adult β̄ (age phenotype 0.75,
+  the fit's initial body and the centre of the training bodies). Centred at β = 0 (age phenotype 0.5, a 13-year-old) it pulled fitted
   adults younger, i.e. smaller and, to keep their silhouette, nearer the camera: 0.2–0.33 m
   too near on 4 ``dig eval-synthetic`` items.
 
 Energy per body, (B,); differentiable in β.
+
+Defaults (what ``dig fit`` uses): the Gaussian with σ = 0.5 centred at the typical adult — the
+distribution of the bodies the garment models were trained on (``data.make.body_shape``) —
+and the box; the height term is off (``w_height`` 0). From one image, body size and camera
+distance trade off, so the prior decides the size: Anny's WHO calibration puts an adult's
+height phenotype near 0.4 with a spread of ~0.05, and pulled fitted bodies shorter and, to keep
+their silhouette, nearer the camera. On 4 ``dig eval-synthetic`` items (body fitted from a
+perturbed start) turning it off and σ 1.5 → 0.5 gave body MVE 170 / 81 / 214 / 120 mm instead of
+299 / 149 / 349 / 117, and garment CD 274 / 66 / 373 / 375 instead of 1056 / 163 / 1340 / 75
+(×10⁻⁴ m²). Set ``w_height`` 1 for photos of people whose heights follow that calibration.
 """
 from __future__ import annotations
 
@@ -37,17 +46,17 @@ class ShapePriorConfig:
 
     Attributes:
         low, high: phenotype box. (Default: 0.05, 0.95)
-        sigma: std of the Gaussian on β. (Default: 1.5)
+        sigma: std of the Gaussian on β. (Default: 0.5, the training bodies' spread)
         centre: its mean β̄, one logit per phenotype. (Default: the typical adult, age logit(0.75))
-        w_box, w_height, w_gauss: term weights. (Default: 10, 1, 1)
+        w_box, w_height, w_gauss: term weights. (Default: 10, 0, 1; see the module docstring)
     """
 
     low: float = 0.05
     high: float = 0.95
-    sigma: float = 1.5
+    sigma: float = 0.5
     centre: tuple[float, ...] = (0.0, math.log(3.0), 0.0, 0.0, 0.0, 0.0)
     w_box: float = 10.0
-    w_height: float = 1.0
+    w_height: float = 0.0
     w_gauss: float = 1.0
 
 

@@ -10,7 +10,8 @@ Held-out (TEST HARD) draped frames are rendered to CIHP label maps + cameras + k
 
 Per fit: CD (×10⁻⁴ m²) and NC (%) of the posed garment against the simulated one, IR (%) of
 the garment inside the fitted body, body MVE (mm) and the per-class IoU. Items are resumable:
-each item's results are written atomically and skipped on a rerun.
+each item's results are written atomically, and a rerun fits only the variants an item lacks
+(so removing a variant's entry from an item's ``results.json`` redoes just that fit).
 """
 from __future__ import annotations
 
@@ -101,8 +102,10 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
     for k, (seq_id, frame) in enumerate(tqdm(items, desc="eval-synthetic", unit="item")):
         item = out_dir / "items" / f"{k:03d}_{seq_id}_f{frame:03d}"
         done = item / "results.json"
-        if done.exists():
-            results.append(json.loads(done.read_text()))
+        rec = json.loads(done.read_text()) if done.exists() else None
+        todo = [v for v in variants if rec is None or v not in rec]
+        if not todo:  # resumed: nothing left to fit here
+            results.append(rec)
             continue
         seq = load_sequence(data_dir / seq_id)
         garment = seq.garment["class"]
@@ -116,8 +119,8 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
         _atomic_json(item / "init_perturbed.json", perturbed_init(truth, seed + k))
         _atomic_json(item / "init_truth.json", {"betas": truth["betas"][0].tolist(), "pose": truth["pose"][0].tolist(),
                                                 "transl": truth["transl"][0].tolist()})
-        rec = {"item": item.name, "sequence": seq_id, "frame": frame, "garment": garment}
-        for variant in variants:
+        rec = rec or {"item": item.name, "sequence": seq_id, "frame": frame, "garment": garment}
+        for variant in todo:
             init = "init_perturbed.json" if variant == "ours" else "init_truth.json"
             inputs = read_inputs(str(item / "seg.png"), "cihp", camera=str(item / "camera.json"),
                                  keypoints=str(item / "keypoints.json") if variant == "ours" else None,
@@ -219,6 +222,6 @@ def register(sub) -> None:
     p.add_argument("--resolution", type=int, default=256, help="rendered label-map size")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--variants", default=",".join(VARIANTS),
-                   help="fits per item, comma-separated (default all: ours, ours_gt_body, baseline); an item's "
-                        "results are written once, so a resumed run keeps the variants it was started with")
+                   help="fits per item, comma-separated (default all: ours, ours_gt_body, baseline); a rerun "
+                        "fits only the variants an item's results.json lacks")
     p.set_defaults(func=_cmd)
