@@ -1,0 +1,41 @@
+"""`dig eval-synthetic` on a one-item dataset: every requested fit is evaluated against the
+truth, and a rerun fits only the variants an item lacks."""
+import json
+
+import numpy as np
+import pytest
+
+from test_fit import tiny_weights  # noqa: F401  (fixture)
+from test_train_sdf import build_tiny_dataset
+
+
+@pytest.fixture(scope="module")
+def one_item_data(tmp_path_factory, anny_body):
+    from data.formats.index import save_index
+
+    root = build_tiny_dataset(tmp_path_factory.mktemp("evalsyn"), anny_body, [("test_hard", "upper", 0.02)], frames=3)
+    save_index(root / "index.json", [{"id": "test_hard_upper_000_tube", "class": "upper", "family": "tube",
+                                      "split": "test_hard", "num_frames": 3}])
+    return root
+
+
+def test_eval_synthetic_fits_and_fills_in_missing_variants(one_item_data, tiny_weights, tmp_path, monkeypatch):  # noqa: F811
+    from fitting.eval_synthetic import run_eval, table_markdown
+
+    monkeypatch.setenv("DIG_WEIGHTS_DIR", str(tiny_weights))
+    out = tmp_path / "eval"
+    s = run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48, variants=("ours_gt_body",))
+    (item,) = (out / "items").iterdir()
+    rec = json.loads((item / "results.json").read_text())
+    assert "ours_gt_body" in rec and "baseline" not in rec and set(s) >= {"ours_gt_body/upper"}
+    r = rec["ours_gt_body"]
+    assert r["mve_mm"] == pytest.approx(0.0, abs=1e-3) and r["mve_centred_mm"] == pytest.approx(0.0, abs=1e-3)
+    assert np.isfinite(r["cd_1e4"]) and 0.0 <= r["ir"] <= 100.0 and set(r["iou"]) == {"body", "upper"}
+    assert rec["init_mve_mm"] > rec["init_mve_centred_mm"] > 0.0  # the perturbed start, raw and centred
+    before = (item / "fit_ours_gt_body" / "report.json").stat().st_mtime_ns
+    s = run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48, variants=("ours_gt_body", "baseline"))
+    rec2 = json.loads((item / "results.json").read_text())
+    assert rec2["ours_gt_body"] == rec["ours_gt_body"] and "baseline" in rec2
+    assert (item / "fit_ours_gt_body" / "report.json").stat().st_mtime_ns == before  # not fitted again
+    md = table_markdown(s, 1)
+    assert "| baseline/upper |" in md and "centred MVE" in md
