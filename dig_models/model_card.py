@@ -78,7 +78,8 @@ def build(data_dir: Path, eval_dir: Path, runs: list[Path], weights: Path = SHIP
     if notes:
         lines += ["## Notes", "", notes, ""]
     ev = json.loads((eval_dir / "eval_models.json").read_text())
-    lines += ["## Figures reached", "", f"`dig eval models --data {ev['data']} --max-frames 4` (marching cubes at "
+    mf = ev.get("max_frames", 4)  # reports before session 3 do not record it; they used 4
+    lines += ["## Figures reached", "", f"`dig eval models --data {ev['data']} --max-frames {mf}` (marching cubes at "
               f"{ev['resolution']}³; {ev['seconds'] / 60:.1f} min):", "", markdown(ev)]
     return "\n".join(lines) + "\n"
 

@@ -39,7 +39,10 @@ the garment stage at 192² with 2 spp and its last 10 iterations at full resolut
 re-extraction every 10 iterations at 97³ with 6,000 faces; model weights frozen. Tried and
 not kept: 2 torch threads for the extractions (slower inside a fit: 45 s instead of 20 s of
 marching cubes + skinning), 1 drjit thread (no gain), spp 2 in the global/body stages (no
-gain), 1 spp in the garment stage (the backward 33 → 32 s at 256² vs 2 spp at 192², and a
+gain), starting each garment's z from the best of the mean code and each family's mean code
+(one extraction + render per candidate, ~10 s: the candidates' soft IoUs differed by < 0.01,
+and the final IoUs on two eval-synthetic items were 0.02–0.05 lower, within run-to-run noise),
+1 spp in the garment stage (the backward 33 → 32 s at 256² vs 2 spp at 192², and a
 noisier body IoU). A render's fixed cost is Mitsuba's scene update after new vertex
 positions, ~1.5 µs per triangle (~75 ms for body + garments), whatever the resolution.
 
