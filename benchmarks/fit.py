@@ -24,7 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from fitting.fit import FitConfig  # noqa: E402
 from fitting.fit_command import read_inputs, run_fit  # noqa: E402
 
-COMPONENTS = ("marching_cubes_s", "skinning_mlps_s", "sdf_s", "body_s", "render_s", "backward_s", "interp_s")
+COMPONENTS = ("marching_cubes_s", "skinning_mlps_s", "sdf_s", "body_s", "render_s", "backward_s", "interp_s",
+              "collision_s")
 
 
 def parse_overrides(items: list[str]) -> dict:
