@@ -53,8 +53,8 @@ within ~2 cm of the skin. So the garment stage drapes and then applies the colli
 (:mod:`dig_models.collision`, ``collision_margin``): every garment vertex inside the fitted
 body or within 4 mm of it is pushed out along the closest body triangle's normal,
 differentiably, in every iteration and in the meshes written out. On the shipped example
-(the weights of session 2) IR upper fell from 6.8 % to 0.3 % at the same IoUs (±0.03) for
-~5 s per fit. The older penalty (``w_interpenetration``, off by default) trades IoU for IR:
+(a held-out t-shirt, session-3 weights) IR upper is 0.09 % with it and 37.3 % without it,
+at upper/lower IoUs within ±0.01, for 1–2 s per fit (0.9 s on an idle machine). The older penalty (``w_interpenetration``, off by default) trades IoU for IR:
 w 0.3 with a 2.5 cm margin gave IR 2.3 / 3.1 %, but upper/lower IoU fell by ~0.05.
 
 Camera: world = camera frame (OpenCV axes). The body model's y-up frame is brought into it
