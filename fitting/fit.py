@@ -54,7 +54,8 @@ within ~2 cm of the skin. So the garment stage drapes and then applies the colli
 body or within 4 mm of it is pushed out along the closest body triangle's normal,
 differentiably, in every iteration and in the meshes written out. On the shipped example
 (a held-out t-shirt, session-3 weights) IR upper is 0.09 % with it and 37.3 % without it,
-at upper/lower IoUs within ±0.01, for 1–2 s per fit (0.9 s on an idle machine). The older penalty (``w_interpenetration``, off by default) trades IoU for IR:
+with upper/lower IoUs within 0.01 but body IoU 0.645 against 0.727 (one pair of loaded runs: the
+pushed sleeves cover more of the arms), for 1–2 s per fit (0.9 s on an idle machine). The older penalty (``w_interpenetration``, off by default) trades IoU for IR:
 w 0.3 with a 2.5 cm margin gave IR 2.3 / 3.1 %, but upper/lower IoU fell by ~0.05.
 
 Camera: world = camera frame (OpenCV axes). The body model's y-up frame is brought into it
