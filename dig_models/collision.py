@@ -1,8 +1,8 @@
 """Collision post-processing of draped garments: push points inside the body out of it.
 
 The learned pose displacement Δx_θ is one field per garment class, so on a garment or a
-pose it has not seen it can move cloth into the body (TEST HARD IR 24 % with the learned
-draping alone, see MODEL_CARD.md). Draping methods commonly finish with a collision step;
+pose it has not seen it can move cloth into the body (TEST HARD upper IR 28 % with the
+learned draping alone, 0.4 % after this step; see MODEL_CARD.md). Draping methods commonly finish with a collision step;
 this is ours, applied after M_G (it is not part of the paper's Eq. 6):
 
     x' = x + max(0, m − d(x)) n(x)
@@ -13,10 +13,9 @@ triangle and the sign are found without gradient (warp BVH; the sign from the cl
 triangle's pseudo-normal, which is what the push follows: where body parts overlap the
 winding number calls a point inside the other part, and pushing it along the closest
 triangle then does not get it out — TEST EASY IR 2.4 % with this sign, 3.1 % with the
-winding number, and 3× faster); x' is then
-differentiable w.r.t. x and the body vertices spanning the triangle, so an image fit keeps
-its gradients: a pushed point moves with the body surface and the loss cannot pull it back
-in.
+winding number, and 3× faster); x' is then differentiable w.r.t. x and the body vertices
+spanning the triangle, so an image fit keeps its gradients: a pushed point moves with the
+body surface and the loss cannot pull it back in.
 """
 from __future__ import annotations
 

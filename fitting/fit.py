@@ -57,9 +57,10 @@ within ~2 cm of the skin. So the garment stage drapes and then applies the colli
 body or within 4 mm of it is pushed out along the closest body triangle's normal,
 differentiably, in every iteration and in the meshes written out. On the shipped example
 (a held-out t-shirt, session-3 weights) IR upper is 0.09 % with it and 37.3 % without it,
-with upper/lower IoUs within 0.01 but body IoU 0.645 against 0.727 (one pair of loaded runs: the
-pushed sleeves cover more of the arms), for 1–2 s per fit (0.9 s on an idle machine). The older penalty (``w_interpenetration``, off by default) trades IoU for IR:
-w 0.3 with a 2.5 cm margin gave IR 2.3 / 3.1 %, but upper/lower IoU fell by ~0.05.
+with upper/lower IoUs within 0.01 but body IoU 0.645 against 0.727 (one pair of loaded
+runs: the pushed sleeves cover more of the arms), for 1–2 s per fit (0.9 s on an idle
+machine). The older penalty (``w_interpenetration``, off by default) trades IoU for IR: w 0.3
+with a 2.5 cm margin gave IR 2.3 / 3.1 %, but upper/lower IoU fell by ~0.05.
 
 Camera: world = camera frame (OpenCV axes). The body model's y-up frame is brought into it
 by the global orientation, initialised to a half turn about x (upright, facing the camera).
@@ -561,7 +562,7 @@ class Fitter:
         target = self._level_now[1] if stage == "garments" else self.coarse_target
         if stage == "garments" or not self.garments:
             terms["iou"] = soft_iou_loss(masks, target)  # classes absent from both are ignored
-        # before the garments are fitted, the body alone explains the whole person silhouette
+        # the person silhouette; before the garments are fitted, the body alone is rendered
         person_pred = 1.0 - torch.prod(1.0 - masks, dim=-1, keepdim=True)
         person_tgt = target.amax(-1, keepdim=True)
         if stage != "garments" and self.garments and c.body_free_under_garments:
