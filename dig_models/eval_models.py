@@ -351,16 +351,21 @@ def run_eval_models(args) -> int:
     for t in tables:
         if t not in TABLES:
             raise ValueError(f"--tables: unknown table {t!r}; expected some of {', '.join(TABLES)}")
+    old = Path(args.out) / "eval_models.json" if args.out else None
+    prev = None
+    if old is not None and old.is_file() and set(tables) != set(TABLES):
+        # keep the tables not recomputed; this run's settings must match the report's (checked
+        # before the evaluation, which takes minutes)
+        prev = json.loads(old.read_text())
+        mine = {"data": str(data), "resolution": args.resolution, "max_frames": args.max_frames,
+                "max_garments": args.max_garments}
+        for k, v in mine.items():
+            if k in prev and prev[k] != v:
+                raise ValueError(f"{old}: made with {k}={prev[k]!r}, this run has {v!r}; "
+                                 "use another --out or recompute every table")
     res = evaluate(data, weights_dir(args.weights), Path(args.runs), classes, load_body_model(args.body),
                    args.resolution, args.max_garments, args.max_frames, tables=tables)
-    old = Path(args.out) / "eval_models.json" if args.out else None
-    if old is not None and old.is_file() and set(tables) != set(TABLES):
-        # keep the tables not recomputed; this run's settings must match the report's
-        prev = json.loads(old.read_text())
-        for k in ("data", "resolution", "max_frames", "max_garments"):
-            if k in prev and prev[k] != res[k]:
-                raise ValueError(f"{old}: made with {k}={prev.get(k)!r}, this run has {res.get(k)!r}; "
-                                 "use another --out or recompute every table")
+    if prev is not None:
         for cls, tab in res["classes"].items():
             merged = {k: v for k, v in prev["classes"].get(cls, {}).items()
                       if k.removesuffix("_missing") not in tables}
