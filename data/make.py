@@ -36,6 +36,7 @@ from data.garments import (LOWER_FAMILIES, UPPER_FAMILIES, belt_vertices, canoni
 
 # settings added after a folder was started that leave its complete sequences as they are
 RESUME_DEFAULTS = {"drape": ("max_distance",), "make": ("min_frames",)}
+GROWABLE = ("n_upper", "n_lower", "n_hard_upper", "n_hard_lower")  # counts a rerun may raise
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "datasets" / "dig_default"
 
 
@@ -246,13 +247,20 @@ def make_dataset(out: str | Path = DEFAULT_OUT, cfg: MakeConfig = CONFIGS["defau
         for part, keys in RESUME_DEFAULTS.items():
             for k in keys:
                 old.setdefault(part, {}).setdefault(k, config[part][k])
-        if old != json.loads(json.dumps(config)):
+        # the plan gives sequence i the same seeds whatever the counts, so a folder can grow: more
+        # garments per group is the same dataset extended; fewer would orphan finished sequences
+        new = json.loads(json.dumps(config))
+        for k in GROWABLE:
+            if new["make"][k] < old["make"].get(k, 0):
+                raise ValueError(f"{cfg_path}: the folder holds {old['make'][k]} for {k}, more than the "
+                                 f"{new['make'][k]} asked for; a dataset can grow, not shrink")
+            old["make"][k] = new["make"][k]
+        if old != new:
             raise ValueError(f"{cfg_path}: the folder holds a dataset made with another config; "
                              f"use another --out or delete the folder")
-    else:
-        tmp = cfg_path.with_name("config.json.tmp")
-        tmp.write_text(json.dumps(config, indent=1))
-        tmp.replace(cfg_path)
+    tmp = cfg_path.with_name("config.json.tmp")
+    tmp.write_text(json.dumps(config, indent=1))
+    tmp.replace(cfg_path)
     entries = plan(cfg)
     for stale in out.glob(".tmp_*"):  # half-written sequences of an interrupted run
         shutil.rmtree(stale)

@@ -79,11 +79,28 @@ def test_make_killed_then_resumed(tmp_path):
 def test_make_refuses_other_config(tmp_path):
     out = tmp_path / "ds"
     out.mkdir()
-    (out / "config.json").write_text(json.dumps({"make": {"n_upper": 99}, "drape": {}}))
+    (out / "config.json").write_text(json.dumps({"make": {"frames": 99}, "drape": {}}))
     from data.make import make_dataset
 
     with pytest.raises(ValueError, match="another config"):
         make_dataset(out, CONFIGS["tiny"])
+
+
+def test_make_grows_a_dataset(tmp_path):
+    """More garments per group extends a folder (sequence i keeps its seeds); fewer is refused."""
+    import dataclasses
+
+    from data.make import make_dataset
+
+    small, big = (dataclasses.replace(CONFIGS["tiny"], n_upper=0, n_lower=k) for k in (0, 1))
+    assert [e for e in plan(big) if e["class"] == "upper"] == plan(dataclasses.replace(big, n_lower=0))
+    out = tmp_path / "ds"
+    make_dataset(out, small, log=lambda *a: None)
+    make_dataset(out, big, log=lambda *a: None)  # grows by one lower sequence
+    assert [e["id"] for e in load_index(out)] == [e["id"] for e in plan(big)]
+    assert json.loads((out / "config.json").read_text())["make"]["n_lower"] == 1
+    with pytest.raises(ValueError, match="grow, not shrink"):
+        make_dataset(out, small, log=lambda *a: None)
 
 
 def test_sequence_round_trip(tmp_path):
