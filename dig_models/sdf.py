@@ -102,7 +102,7 @@ class GarmentSDF(nn.Module):
 
 def sdf_loss(model: GarmentSDF, z: torch.Tensor, x_vol: torch.Tensor, s_vol: torch.Tensor,
              x_surf: torch.Tensor, n_surf: torch.Tensor, lambda_grad: float = 0.1, lambda_reg: float = 1e-3,
-             clamp: float = 0.1) -> dict[str, torch.Tensor]:
+             clamp: float | None = None) -> dict[str, torch.Tensor]:
     """Eq. 2–3 for one batch of garments.
 
     Args:
@@ -111,8 +111,12 @@ def sdf_loss(model: GarmentSDF, z: torch.Tensor, x_vol: torch.Tensor, s_vol: tor
         x_surf, n_surf: (G, Ns, 3) surface points of M_clean and their unit normals.
         lambda_grad: weight of L_grad (normals on X_s, eikonal on X_v). (Default: 0.1)
         lambda_reg: weight of ‖z‖². (Default: 1e-3)
-        clamp: L1 of Eq. 2 on distances clamped to ±clamp (DeepSDF), which focuses the
-            capacity near the surface. (Default: 0.1)
+        clamp: L1 of Eq. 2 on distances clamped to ±clamp (DeepSDF); None: the plain L1
+            (the paper's). Do not combine a clamp with the eikonal term: the clamped target
+            asks only "≥ clamp" far from the garment while the eikonal term asks for unit
+            slope, and the network meets both with thin ghost shells of other garments
+            (measured: shorts decoded with trouser legs, recon CD 140–430 vs 0.5–1.5 ×10⁻⁴
+            unclamped, 6 lower garments, 800 steps). (Default: None)
 
     Returns:
         dict with 'loss' and its terms 'sdf', 'normal', 'eikonal', 'reg'.
@@ -125,7 +129,10 @@ def sdf_loss(model: GarmentSDF, z: torch.Tensor, x_vol: torch.Tensor, s_vol: tor
     fs = model(xs, zs)
     (gv,) = torch.autograd.grad(fv.sum(), xv, create_graph=True)
     (gs,) = torch.autograd.grad(fs.sum(), xs, create_graph=True)
-    l_sdf = (fv.clamp(-clamp, clamp) - s_vol.clamp(-clamp, clamp)).abs().mean() + fs.abs().mean()
+    if clamp:
+        l_sdf = (fv.clamp(-clamp, clamp) - s_vol.clamp(-clamp, clamp)).abs().mean() + fs.abs().mean()
+    else:
+        l_sdf = (fv - s_vol).abs().mean() + fs.abs().mean()
     l_normal = ((gs - n_surf) ** 2).sum(-1).mean()
     l_eik = ((gv.norm(dim=-1) - 1.0) ** 2).mean()
     l_reg = (z ** 2).sum(-1).mean() if g else z.new_zeros(())

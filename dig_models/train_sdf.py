@@ -58,6 +58,8 @@ class SdfTrainConfig:
         volume_points, surface_points: samples per garment per step. (Default: 2048, 1024)
         lr, latent_lr: Adam learning rates of the network and of the codes. (Default: 5e-4, 1e-2)
         lambda_reg: weight of ‖z‖². (Default: 1e-3)
+        clamp: the L1 of Eq. 2 on distances clamped to ±clamp (DeepSDF); None: unclamped.
+            (Default: 0.1)
         seed: (Default: 0)
         checkpoint_seconds: (Default: 120)
     """
@@ -74,6 +76,7 @@ class SdfTrainConfig:
     lr: float = 5e-4
     latent_lr: float = 1e-2
     lambda_reg: float = 1e-3
+    clamp: float | None = None
     seed: int = 0
     checkpoint_seconds: float = 120.0
 
@@ -242,7 +245,7 @@ def train_sdf(cfg: SdfTrainConfig, data_dir: str | Path, run_dir: str | Path, ou
         gids = rng.choice(len(ids), size=cfg.garments_per_batch, replace=len(ids) < cfg.garments_per_batch)
         xv, sv, xs, ns = _batch(samples, gids, cfg, rng)
         res = sdf_loss(model, latents[torch.from_numpy(gids)], xv, sv, xs, ns, lambda_grad=lambda_grad,
-                       lambda_reg=cfg.lambda_reg)
+                       lambda_reg=cfg.lambda_reg, clamp=cfg.clamp)
         opt.zero_grad(set_to_none=True)
         res["loss"].backward()
         opt.step(); sched.step()
@@ -280,6 +283,9 @@ def register_train(tsub) -> None:
     p.add_argument("--batch-garments", type=int, default=SdfTrainConfig.garments_per_batch)
     p.add_argument("--latent-lr", type=float, default=SdfTrainConfig.latent_lr, help="Adam lr of the codes (default 1e-2)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--clamp", type=float, default=0.0,
+                   help="L1 on distances clamped to ±this, DeepSDF-style (normalised units; default 0: "
+                        "unclamped, the paper's L1)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the CPU is shared)")
     p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
     p.add_argument("--time-limit", type=float, default=None,
@@ -293,13 +299,15 @@ def run_train_sdf(args) -> int:
 
     torch.set_num_threads(max(1, args.threads))
     cfg = SdfTrainConfig(garment_class=args.garment, variant=args.variant, width=args.width, steps=args.steps,
-                         garments_per_batch=args.batch_garments, seed=args.seed, latent_lr=args.latent_lr)
+                         garments_per_batch=args.batch_garments, seed=args.seed, latent_lr=args.latent_lr,
+                         clamp=args.clamp or None)
     run_dir = Path(args.run_dir or f"runs/sdf_{args.garment}_{args.variant}")
     out = Path(args.out) if args.out else (SHIPPED_DIR / f"{args.garment}_sdf.safetensors" if args.variant == "full"
                                            else run_dir / f"{args.garment}_sdf.safetensors")
     cmd = " ".join(["dig", "train", "sdf", "--garment", args.garment, "--variant", args.variant, "--width",
                     str(args.width), "--steps", str(args.steps), "--batch-garments", str(args.batch_garments), "--latent-lr",
-                    str(args.latent_lr), "--seed", str(args.seed), "--data", str(args.data)])
+                    str(args.latent_lr), "--seed", str(args.seed), "--clamp", str(args.clamp or 0),
+                    "--data", str(args.data)])
     s = train_sdf(cfg, args.data, run_dir, out, resume=args.resume, command=cmd, time_limit=args.time_limit)
     print(f"{out}: SDF of {s['garments']} {args.garment} garments, {s['steps']} steps in {s['seconds']:.0f} s, "
           f"final loss {s['final'].get('loss', float('nan')):.4f}")

@@ -44,3 +44,21 @@ def test_tiny_sdf_overfits_a_torus():
     ref.vertices = ref.vertices[:, [0, 2, 1]]  # trimesh's ring lies in xy; ours in xz
     cd = chamfer_distance(mesh.vertices, mesh.faces, ref.vertices, ref.faces, count=10000)
     assert cd < 1e-3, cd  # from ~0.1 at initialisation; ≈ 2 cm RMS on a 1.3 m wide torus
+
+
+def test_sdf_loss_clamp_and_plain_l1():
+    """Eq. 2's L1 is plain by default; ``clamp`` limits both sides (DeepSDF) — known values."""
+    torch.manual_seed(0)
+    model = GarmentSDF(GarmentSDFConfig(width=16))
+    z = torch.zeros(1, 12)
+    xv = torch.rand(1, 64, 3) * 2 - 1
+    xs = torch.rand(1, 8, 3) * 2 - 1
+    ns = torch.nn.functional.normalize(torch.randn(1, 8, 3), dim=-1)
+    with torch.no_grad():
+        fv, fs = model(xv, z[:, None]), model(xs, z[:, None])
+    target = fv + 0.5  # every volume point 0.5 off
+    plain = sdf_loss(model, z, xv, target, xs, ns, lambda_grad=0.0, lambda_reg=0.0)
+    assert torch.allclose(plain["sdf"], 0.5 + fs.abs().mean(), atol=1e-5)
+    clamped = sdf_loss(model, z, xv, target, xs, ns, lambda_grad=0.0, lambda_reg=0.0, clamp=0.1)
+    want = (fv.clamp(-0.1, 0.1) - target.clamp(-0.1, 0.1)).abs().mean() + fs.abs().mean()
+    assert torch.allclose(clamped["sdf"], want, atol=1e-5) and clamped["sdf"] < plain["sdf"]
