@@ -79,7 +79,8 @@ def build(data_dir: Path, eval_dir: Path, runs: list[Path], weights: Path = SHIP
         lines += ["## Notes", "", notes, ""]
     ev = json.loads((eval_dir / "eval_models.json").read_text())
     mf = ev.get("max_frames", 4)  # reports before session 3 do not record it; they used 4
-    lines += ["## Figures reached", "", f"`dig eval models --data {ev['data']} --max-frames {mf}` (marching cubes at "
+    mg = f" --max-garments {ev['max_garments']}" if ev.get("max_garments") else ""
+    lines += ["## Figures reached", "", f"`dig eval models --data {ev['data']} --max-frames {mf}{mg}` (marching cubes at "
               f"{ev['resolution']}³; {ev['seconds'] / 60:.1f} min):", "", markdown(ev)]
     return "\n".join(lines) + "\n"
 
