@@ -353,9 +353,9 @@ def run_eval_models(args) -> int:
             raise ValueError(f"--tables: unknown table {t!r}; expected some of {', '.join(TABLES)}")
     old = Path(args.out) / "eval_models.json" if args.out else None
     prev = None
-    if old is not None and old.is_file() and set(tables) != set(TABLES):
-        # keep the tables not recomputed; this run's settings must match the report's (checked
-        # before the evaluation, which takes minutes)
+    if old is not None and old.is_file() and (set(tables) != set(TABLES) or set(classes) != {"upper", "lower"}):
+        # keep the tables and classes not recomputed; this run's settings must match the report's
+        # (checked before the evaluation, which takes minutes)
         prev = json.loads(old.read_text())
         mine = {"data": str(data), "resolution": args.resolution, "max_frames": args.max_frames,
                 "max_garments": args.max_garments}

@@ -113,3 +113,21 @@ def test_eval_models_tables_subset_merges_into_the_report(setup, capsys):
     assert "unknown table 'bogus'" in capsys.readouterr().err
     assert main(args + ["--tables", "order", "--max-frames", "2"]) == 1  # settings differ from the report's
     assert "max_frames=0" in capsys.readouterr().err
+
+
+def test_eval_models_one_class_keeps_the_other(setup, capsys):
+    """All tables of --garment upper into a report that also holds lower: lower stays."""
+    from fitting.cli import main
+
+    data, w, runs, root = setup
+    out = root / "report_classes"
+    out.mkdir()
+    lower = {"deform_hard": {"ours": {"ED": 1.0}}}
+    (out / "eval_models.json").write_text(json.dumps(
+        {"data": str(data), "resolution": 33, "max_frames": 0, "max_garments": 0, "seconds": 1.0,
+         "classes": {"lower": lower, "upper": {"deform_hard": {}}}}))
+    assert main(["eval", "models", "--data", str(data), "--weights", str(w), "--runs", str(runs), "--out", str(out),
+                 "--garment", "upper", "--resolution", "33"]) == 0
+    res = json.loads((out / "eval_models.json").read_text())
+    assert res["classes"]["lower"] == lower and "ours" in res["classes"]["upper"]["deform_hard"]
+    assert set(res["classes"]["upper"]) >= {"recon", "deform_easy", "deform_hard", "deform_sdf", "order"}
