@@ -59,7 +59,8 @@ class SdfTrainConfig:
         lr, latent_lr: Adam learning rates of the network and of the codes. (Default: 5e-4, 1e-2)
         lambda_reg: weight of ‖z‖². (Default: 1e-3)
         clamp: the L1 of Eq. 2 on distances clamped to ±clamp (DeepSDF); None: unclamped.
-            (Default: 0.1)
+            (Default: None)
+        max_garments: train on the first N garments of the class (by id); 0: all. (Default: 0)
         seed: (Default: 0)
         checkpoint_seconds: (Default: 120)
     """
@@ -77,6 +78,7 @@ class SdfTrainConfig:
     latent_lr: float = 1e-2
     lambda_reg: float = 1e-3
     clamp: float | None = None
+    max_garments: int = 0
     seed: int = 0
     checkpoint_seconds: float = 120.0
 
@@ -204,6 +206,8 @@ def train_sdf(cfg: SdfTrainConfig, data_dir: str | Path, run_dir: str | Path, ou
 
     filename, lambda_grad = VARIANTS[cfg.variant]
     seqs = train_sequences(data_dir, cfg.garment_class, need=(filename,))
+    if cfg.max_garments:  # the first N by id: a grown dataset (`dig data make` with larger counts) keeps its old ones first
+        seqs = seqs[:cfg.max_garments]
     ids = [s["id"] for s in seqs]
     samples = load_sdf_samples(seqs, filename)
     run_dir, out = Path(run_dir), Path(out)
@@ -283,6 +287,8 @@ def register_train(tsub) -> None:
     p.add_argument("--batch-garments", type=int, default=SdfTrainConfig.garments_per_batch)
     p.add_argument("--latent-lr", type=float, default=SdfTrainConfig.latent_lr, help="Adam lr of the codes (default 1e-2)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-garments", type=int, default=0,
+                   help="train on the first N garments of the class, by id (default 0: all)")
     p.add_argument("--clamp", type=float, default=0.0,
                    help="L1 on distances clamped to ±this, DeepSDF-style (normalised units; default 0: "
                         "unclamped, the paper's L1)")
@@ -300,13 +306,15 @@ def run_train_sdf(args) -> int:
     torch.set_num_threads(max(1, args.threads))
     cfg = SdfTrainConfig(garment_class=args.garment, variant=args.variant, width=args.width, steps=args.steps,
                          garments_per_batch=args.batch_garments, seed=args.seed, latent_lr=args.latent_lr,
-                         clamp=args.clamp or None)
+                         clamp=args.clamp or None,
+                         max_garments=args.max_garments)
     run_dir = Path(args.run_dir or f"runs/sdf_{args.garment}_{args.variant}")
     out = Path(args.out) if args.out else (SHIPPED_DIR / f"{args.garment}_sdf.safetensors" if args.variant == "full"
                                            else run_dir / f"{args.garment}_sdf.safetensors")
     cmd = " ".join(["dig", "train", "sdf", "--garment", args.garment, "--variant", args.variant, "--width",
                     str(args.width), "--steps", str(args.steps), "--batch-garments", str(args.batch_garments), "--latent-lr",
                     str(args.latent_lr), "--seed", str(args.seed), "--clamp", str(args.clamp or 0),
+                    *(["--max-garments", str(args.max_garments)] if args.max_garments else []),
                     "--data", str(args.data)])
     s = train_sdf(cfg, args.data, run_dir, out, resume=args.resume, command=cmd, time_limit=args.time_limit)
     print(f"{out}: SDF of {s['garments']} {args.garment} garments, {s['steps']} steps in {s['seconds']:.0f} s, "

@@ -109,6 +109,16 @@ def test_sdf_trainer_learns_resumes_and_loads(tiny_data, tmp_path):
     assert torch.allclose(gm.latents, ca["latents"], atol=1e-3)
 
 
+def test_max_garments_takes_the_first_by_id(tiny_data, tmp_path):
+    from dig_models.garment_model import load_sdf
+    from dig_models.train_sdf import train_sdf
+
+    s = train_sdf(_cfg(steps=2, max_garments=1), tiny_data, tmp_path / "r", tmp_path / "upper_sdf.safetensors",
+                  progress=False)
+    assert s["garments"] == 1
+    assert load_sdf(tmp_path / "upper_sdf.safetensors")[2]["garment_ids"] == ["train_upper_000_tube"]
+
+
 def test_no_proc_variant_reads_the_noproc_samples(tiny_data, tmp_path):
     from dig_models.train_sdf import VARIANTS, train_sdf
 
