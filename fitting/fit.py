@@ -25,15 +25,16 @@ iterations, this project's 2-core CPU machine while other jobs ran on it; second
 ±25 % with that load, and IoUs by ±0.05 between runs because drjit's scatter-add order is not
 deterministic):
 
-| | before | after (loaded) | session 3, idle machine |
-|---|---|---|---|
-| total | 370 s | 61–77 s | 53.2 s |
-| global / body / garments stages | 16 / 29 / 314 | 6–7 / 6–13 / 42–46 | 4.4 / 7.1 / 35.7 |
-| marching cubes / skinning MLPs / SDF | 61 / 38 / 33 | 9–10 / 11–15 / 0.6–0.8 | 8.2 / 8.9 / 0.6 |
-| render / backward / collision step | 32 / 154 / – | 10–14 / 23–30 / – | 7.2 / 18.5 / 0.9 |
+| | before | after (loaded) | session 3, idle | session 4, idle |
+|---|---|---|---|---|
+| total | 370 s | 61–77 s | 53.2 s | 45.9 s |
+| global / body / garments stages | 16 / 29 / 314 | 6–7 / 6–13 / 42–46 | 4.4 / 7.1 / 35.7 | 3.5 / 6.4 / 32.1 |
+| marching cubes / skinning MLPs / SDF | 61 / 38 / 33 | 9–10 / 11–15 / 0.6–0.8 | 8.2 / 8.9 / 0.6 | 6.2 / 7.8 / 0.4 |
+| render / backward / collision step | 32 / 154 / – | 10–14 / 23–30 / – | 7.2 / 18.5 / 0.9 | 6.7 / 16.8 / 0.9 |
 
-(The last column is ``benchmarks/fit.py --repeats 3``, median, on the example remade in
-session 3 with nothing else running; the closest-vertex baseline took 60.3 s in the same run.)
+(The last two columns are ``benchmarks/fit.py --repeats 3``, median, on the example remade in
+session 3 with nothing else running; the closest-vertex baseline took 60.3 s and 45.0 s in the
+same runs. Session 4's ghost-free SDFs give smaller garment shells, hence the faster extractions.)
 
 What did it, largest first: torch on one thread while fitting (``torch_threads``; two
 OpenMP threads beside drjit's pool made a garment iteration 4× slower); the garment SDF
