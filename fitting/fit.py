@@ -34,7 +34,8 @@ deterministic):
 
 (The last two columns are ``benchmarks/fit.py --repeats 3``, median, on the example remade in
 session 3 with nothing else running; the closest-vertex baseline took 60.3 s and 45.0 s in the
-same runs. Session 4's ghost-free SDFs give smaller garment shells, hence the faster extractions.)
+same runs. The ghost-free session-4 SDFs give smaller shells, the likely reason for the faster
+extractions.)
 
 What did it, largest first: torch on one thread while fitting (``torch_threads``; two
 OpenMP threads beside drjit's pool made a garment iteration 4× slower); the garment SDF
