@@ -87,9 +87,11 @@ class SdfTrainConfig:
             raise ValueError(f"--garment must be 'upper' or 'lower', got {self.garment_class!r}")
         if self.variant not in VARIANTS:
             raise ValueError(f"--variant must be one of {', '.join(VARIANTS)}, got {self.variant!r}")
-        if self.steps < 1 or self.width < 8 or self.garments_per_batch < 1:
+        if self.steps < 1 or self.width < 8 or self.garments_per_batch < 1 or self.max_garments < 0 or \
+                (self.clamp is not None and self.clamp <= 0):
             raise ValueError(f"bad SDF training sizes: steps {self.steps}, width {self.width}, "
-                             f"garments_per_batch {self.garments_per_batch}")
+                             f"garments_per_batch {self.garments_per_batch}, max_garments {self.max_garments}, "
+                             f"clamp {self.clamp}")
 
 
 # ---------------------------------------------------------------------- dataset helpers
