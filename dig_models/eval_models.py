@@ -91,7 +91,7 @@ def recon_table(garment_class: str, data_dir: Path, weights: Path, runs: Path, b
             continue
         sdf, latents, meta = load_sdf(path)
         ids = meta["garment_ids"][:max_garments] if max_garments else meta["garment_ids"]
-        rows = []
+        rows, per_garment = [], {}
         for i, gid in enumerate(tqdm(ids, desc=f"recon {garment_class} {variant}", disable=not progress, leave=False)):
             seq = data_dir / gid
             if not seq.is_dir():
@@ -104,9 +104,10 @@ def recon_table(garment_class: str, data_dir: Path, weights: Path, runs: Path, b
             rows.append({"CD": 1e4 * chamfer_distance(v, f, gv, gf, NC_SAMPLES),
                          "NC": normal_consistency(v, f, gv, gf, NC_SAMPLES),
                          "IR": interpenetration_ratio(v, f, bq)})
-        if rows:
+            per_garment[gid] = round(rows[-1]["CD"], 3)
+        if rows:  # per-garment CD in the JSON: a mean can hide a few garments decoded wrong
             out[row] = {**_mean(rows), "garments": len(rows), "steps": meta.get("training", {}).get("steps", "?"),
-                        "file": str(path)}
+                        "file": str(path), "CD_per_garment": per_garment}
     return out
 
 
@@ -265,7 +266,7 @@ def markdown(results: dict) -> str:
             if not t:
                 lines.append(f"_not available: {tables.get(key + '_missing', 'no weights or data')}_\n")
                 continue
-            cols = [c for c in next(iter(t.values())) if c not in ("file",)]
+            cols = [c for c in next(iter(t.values())) if c not in ("file", "CD_per_garment")]
             lines.append("| method | " + " | ".join(cols) + " |")
             lines.append("|---" * (len(cols) + 1) + "|")
             for row, vals in t.items():

@@ -62,6 +62,8 @@ def test_eval_models_prints_every_table(setup, anny_body, capsys):
     res = json.loads((out / "eval_models.json").read_text())
     t = res["classes"]["upper"]
     assert set(t["recon"]) == {"w/o proc, w/o L_grad", "w/o L_grad", "full"}
+    full = t["recon"]["full"]
+    assert abs(np.mean(list(full["CD_per_garment"].values())) - full["CD"]) < 1e-2 and "CD_per_garment" not in md
     assert t["deform_hard"]["ours"]["frames"] == 10 and t["deform_easy"]["ours"]["frames"] == 1
     assert set(t["deform_sdf"]) == {"SMPLicit-style w/o proc", "SMPLicit-style w/ proc", "ours w/o proc", "ours w/ proc",
                                     "ours + collision step w/o proc", "ours + collision step w/ proc"}
