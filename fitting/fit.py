@@ -44,12 +44,21 @@ the garment stage at 192² with 2 spp and its last 10 iterations at full resolut
 re-extraction every 10 iterations at 97³ with 6,000 faces; model weights frozen. Tried and
 not kept: 2 torch threads for the extractions (slower inside a fit: 45 s instead of 20 s of
 marching cubes + skinning), 1 drjit thread (no gain), spp 2 in the global/body stages (no
-gain), starting each garment's z from the best of the mean code and each family's mean code
-(one extraction + render per candidate, ~10 s: the candidates' soft IoUs differed by < 0.01,
-and the final IoUs on two eval-synthetic items were 0.02–0.05 lower, within run-to-run noise),
-1 spp in the garment stage (the backward 33 → 32 s at 256² vs 2 spp at 192², and a
+gain), 1 spp in the garment stage (the backward 33 → 32 s at 256² vs 2 spp at 192², and a
 noisier body IoU). A render's fixed cost is Mitsuba's scene update after new vertex
 positions, ~1.5 µs per triangle (~75 ms for body + garments), whatever the resolution.
+
+Latent search (``latent_search``): the soft IoU has local minima in z. From the mean code a
+pair of trousers stopped at 3/4 length (a longer leg pays off only once it reaches the ankle),
+and the mean of shorts and trousers lies between the two. So the garment stage starts each z
+from the best of the mean code and each family's mean code (t-shirt, long sleeve, tank;
+trousers, shorts), one render each with the closest-vertex skinning (3.4 s per fit; scoring
+with the learned skinning chose the same codes). With the GT body fixed on the 10 items of
+``dig eval-synthetic --n 10`` (session-4 weights), lower CD fell from 16.5 to 7.3 ×1e-4 and IoU
+rose from 0.74 to 0.77 (trousers 0.62 → 0.76 and 0.62 → 0.70); upper stayed within run-to-run
+noise (CD 8.3 → 8.8, IoU 0.81 → 0.80). On the README example lower IoU went from 0.745 to
+0.911. Session 3 tried this with SDFs that had ghost sleeves and legs, and every candidate
+scored alike. Without a search, every garment starts at the mean code, as in the paper.
 
 Interpenetration: the learned draping alone leaves garments partly inside the body (its
 Δx_θ is one field per garment class, and wrong for an unseen garment or pose), and the
@@ -155,6 +164,15 @@ class FitConfig:
         torch_threads: torch threads while fitting, 0: unchanged. The loop's tensors are small;
             two OpenMP threads beside drjit's pool (and other jobs) on 2 cores made a garment
             iteration 2.8 s instead of 0.7 s. (Default: 1)
+        latent_search: before the garment stage, each garment's z starts from the best of the
+            mean code and each garment family's mean code (families read from the training
+            garments' ids), scored by the soft IoU of one render per candidate with the
+            closest-vertex skinning (no MLPs; the shape of the candidate decides, e.g. trouser
+            versus shorts length, not the draping details); the garments are chosen one after
+            the other, the others at their current code. False: the mean code (the paper).
+            (Default: True)
+        latent_prior_centre: ``start``: the ‖z − z̄‖² regulariser is centred on the code the
+            search chose; ``mean``: on the mean code. (Default: start)
         extraction_threads: torch threads for re-extractions, 0: the process's thread count.
             Alone, the skinning field's 13,718-way softmax runs 1.3–1.7 s per 10k points on 2
             threads and 2.4 s on 1, but inside a fit (drjit's pool beside it, a loaded machine)
@@ -193,6 +211,9 @@ class FitConfig:
     lazy_sdf: bool = True
     torch_threads: int = 1
     extraction_threads: int = 1
+    latent_search: bool = True
+    latent_prior_centre: str = "start"
+    latent_search_skinning: str = "closest"
 
     def stage_iters(self, with_garments: bool = True) -> list[int]:
         """Iterations of each stage; without garments the last stage's share goes to ``body``."""
@@ -274,6 +295,7 @@ class GarmentState:
 
     model: GarmentModel
     z: torch.Tensor                      # (D,) latent, optimised
+    z_prior: torch.Tensor | None = None  # (D,) centre of the latent regulariser (default: the mean code)
     vertices: torch.Tensor | None = None  # (V, 3) canonical metres of the last extraction
     faces: torch.Tensor | None = None
     normals_n: torch.Tensor | None = None  # (V, 3) ∇f in normalised space
@@ -298,6 +320,7 @@ class FitResult:
     history: list[dict[str, float]] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
     interpenetration: dict[str, float] = field(default_factory=dict)  # IR (%) per garment vs the fitted body
+    latent_search: dict[str, dict] = field(default_factory=dict)  # per garment: candidates' losses, the one chosen
 
 
 def default_camera(width: int, height: int) -> Camera:
@@ -376,8 +399,10 @@ class Fitter:
             self._collider = BodyCollider(body.faces, config.collision_margin)
         self.history: list[dict[str, float]] = []
         self.seconds: dict[str, float] = {}
+        self.latent_scores: dict[str, list[float]] = {}
+        self.latent_candidate_names: dict[str, list[str]] = {}
         self.timing = {"marching_cubes": 0.0, "skinning_mlps": 0.0, "sdf": 0.0, "body": 0.0, "render": 0.0,
-                       "backward": 0.0, "interp": 0.0, "collision": 0.0}
+                       "backward": 0.0, "interp": 0.0, "collision": 0.0, "latent_search": 0.0}
         self.progress = progress
         self._kp_index = None
         if keypoints is not None:
@@ -412,13 +437,9 @@ class Fitter:
     def _extract_now(self, g: GarmentState, decimate: bool) -> None:
         t = time.perf_counter()
         mesh = g.model.canonical_mesh(g.z, self.fit_meshing if decimate else self.meshing)
-        nf = mesh.faces.shape[0]
-        if decimate and nf > self.config.max_garment_faces:
-            import fast_simplification
-
-            v, f = fast_simplification.simplify(mesh.vertices.numpy(), mesh.faces.numpy().astype(np.int32),
-                                                target_reduction=1.0 - self.config.max_garment_faces / nf)
-            mesh = type(mesh)(torch.from_numpy(v.astype(np.float32)), torch.from_numpy(f.astype(np.int64)), mesh.evaluated)
+        if decimate and mesh.faces.shape[0] > self.config.max_garment_faces:
+            v, f = _decimate(mesh.vertices, mesh.faces, self.config.max_garment_faces)
+            mesh = type(mesh)(v, f, mesh.evaluated)
         self.timing["marching_cubes"] += time.perf_counter() - t
         if mesh.vertices.shape[0] == 0:
             g.vertices, g.faces, g.inputs = None, None, None
@@ -480,6 +501,75 @@ class Fitter:
             xs = differentiable_surface(xn, g.model.sdf(xn, g.z), g.normals_n)
         self.timing["sdf"] += time.perf_counter() - t
         return denormalize(xs, g.model.garment_class)[None]
+
+    @torch.no_grad()
+    def choose_latents(self) -> dict[str, list[float]]:
+        """Start each garment's z at the best of its candidate codes (:func:`candidate_latents`),
+        scored by the soft IoU loss of one render at the garment stage's resolution, with the
+        closest-vertex skinning and the body as fitted so far; returns the scores per garment.
+
+        Why: the soft IoU has local minima in z. From the mean code a pair of trousers can
+        stop at 3/4 length (a longer leg only pays off once it reaches the ankle), and the
+        mean of shorts and trousers lies between them."""
+        t0 = time.perf_counter()
+        p = self.params
+        out = self.body(p.betas, p.pose, p.transl)
+        renderer, target = self.garment_level
+        current = {}  # name -> (faces, posed vertices) of the codes chosen so far
+        scores = {}
+
+        def candidate_mesh(g: GarmentState, z: torch.Tensor):
+            t = time.perf_counter()
+            mesh = g.model.canonical_mesh(z, self.fit_meshing)
+            self.timing["marching_cubes"] += time.perf_counter() - t
+            if mesh.vertices.shape[0] == 0:
+                return None
+            v, f = _decimate(mesh.vertices, mesh.faces, self.config.max_garment_faces)
+            if self.config.latent_search_skinning == "learned" and g.model.skinning is not None:
+                t = time.perf_counter()
+                inputs = self._skinning_inputs(g, v)
+                self.timing["skinning_mlps"] += time.perf_counter() - t
+                posed = drape(self.body, inputs, p.betas, p.pose, out, v[None], g.model.skinning.pose_displacement)[0]
+            else:
+                posed = drape(self.body, closest_vertex_inputs(self.body, v), p.betas, p.pose, out, v[None])[0]
+            if self._collider is not None:
+                self._collider.update(out.vertices[0])
+                posed = self._collider.push(posed)
+            return f, posed
+
+        for name, g in self.garments.items():
+            current[name] = candidate_mesh(g, g.z.detach())
+        for name, g in self.garments.items():
+            cands = candidate_latents(g.model)
+            self.latent_candidate_names[name] = candidate_names(g.model)
+            losses = []
+            for k, z in enumerate(cands):
+                m = current[name] if k == 0 else candidate_mesh(g, z)  # k = 0 is the mean code
+                if m is None:
+                    losses.append(math.inf)
+                    continue
+                meshes = [MeshInput(self._to_camera(out.vertices[0]), self.body.faces, LABEL_OF["body"])]
+                for other, om in current.items():
+                    fm = m if other == name else om
+                    if fm is not None:
+                        meshes.append(MeshInput(self._to_camera(fm[1]), fm[0], LABEL_OF[other]))
+                t = time.perf_counter()
+                masks = renderer.render(meshes, seed=self.config.seed * 100003 + 7919 + k)
+                self.timing["render"] += time.perf_counter() - t
+                losses.append(float(soft_iou_loss(masks, target)))
+                if k == 0 or losses[-1] < min(losses[:-1]):
+                    best_mesh = m
+            best = int(np.argmin(losses))
+            current[name] = best_mesh
+            g.z.data.copy_(cands[best])
+            if self.config.latent_prior_centre == "start":
+                g.z_prior = cands[best].clone()
+            scores[name] = losses
+            logger.info("latent search %s: soft IoU losses %s, chose candidate %d", name,
+                        ", ".join(f"{x:.4f}" for x in losses), best)
+        self.timing["latent_search"] = self.timing.get("latent_search", 0.0) + time.perf_counter() - t0
+        self.latent_scores = scores
+        return scores
 
     # ------------------------------------------------------------------- step
     def _to_camera(self, v: torch.Tensor) -> torch.Tensor:
@@ -584,7 +674,8 @@ class Fitter:
             terms["shape_prior"] = c.w_shape_prior * self.shape_prior.energy(p.betas).mean()
         if stage == "garments":
             for g in self.garments.values():
-                terms[f"latent_{g.model.garment_class}"] = c.w_latent * ((g.z - g.model.mean_latent) ** 2).sum()
+                centre = g.model.mean_latent if g.z_prior is None else g.z_prior
+                terms[f"latent_{g.model.garment_class}"] = c.w_latent * ((g.z - centre) ** 2).sum()
             if c.w_interpenetration > 0 and posed:
                 terms["interpenetration"] = c.w_interpenetration * self.interpenetration(out.vertices[0], posed)
         total = sum(terms.values())
@@ -636,6 +727,8 @@ class Fitter:
             if stage == "garments" and not self.garments:
                 continue
             t_stage = time.perf_counter()
+            if stage == "garments" and c.latent_search:
+                self.choose_latents()
             opt = self._optimizer(stage)
             for i in range(n):
                 if stage == "garments":
@@ -690,7 +783,42 @@ class Fitter:
         logger.info("lazy SDF backward: %d garment vertex evaluations in all", sdf_points)
         self.seconds.update({f"{k}_s": v for k, v in self.timing.items()})
         return FitResult(detached, self.garments, out.vertices[0].detach(), {k: v.detach() for k, v in posed.items()},
-                         fitted_camera, masks, self.target, ious, self.history, dict(self.seconds), ir)
+                         fitted_camera, masks, self.target, ious, self.history, dict(self.seconds), ir,
+                         {k: {"losses": [x if math.isfinite(x) else None for x in v], "chosen": int(np.argmin(v)), "candidates": self.latent_candidate_names[k]}
+                          for k, v in self.latent_scores.items()})
+
+
+def candidate_latents(model: GarmentModel) -> list[torch.Tensor]:
+    """Starting codes for :meth:`Fitter.choose_latents`: the mean code first, then the mean code
+    of each garment family among the training garments (the family is the last ``_`` field of
+    a garment id, e.g. ``train_lower_003_shorts``), in the order the families first appear."""
+    return [model.mean_latent.clone()] + [model.latents[idx].mean(0) for idx in _families(model).values()]
+
+
+def candidate_names(model: GarmentModel) -> list[str]:
+    """Names of :func:`candidate_latents`' codes: ``mean``, then the families."""
+    return ["mean"] + list(_families(model))
+
+
+def _families(model: GarmentModel) -> dict[str, list[int]]:
+    ids = model.meta.get("sdf", {}).get("garment_ids") or []
+    families: dict[str, list[int]] = {}
+    if len(ids) == model.latents.shape[0]:
+        for i, gid in enumerate(ids):
+            families.setdefault(str(gid).rsplit("_", 1)[-1], []).append(i)
+    return families if len(families) > 1 else {}
+
+
+def _decimate(vertices: torch.Tensor, faces: torch.Tensor, max_faces: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Quadric decimation (fast-simplification) to at most ``max_faces`` faces."""
+    nf = faces.shape[0]
+    if nf <= max_faces:
+        return vertices, faces
+    import fast_simplification
+
+    v, f = fast_simplification.simplify(vertices.numpy(), faces.numpy().astype(np.int32),
+                                        target_reduction=1.0 - max_faces / nf)
+    return torch.from_numpy(v.astype(np.float32)), torch.from_numpy(f.astype(np.int64))
 
 
 def _meshing(resolution: int) -> MeshingConfig:

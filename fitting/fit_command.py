@@ -138,6 +138,8 @@ def _cmd_fit(args) -> int:
         if not args.collision_margin >= 0:
             raise ValueError(f"--collision-margin must be >= 0 metres, got {args.collision_margin}")
         cfg = replace(cfg, collision_margin=args.collision_margin)
+    if args.no_latent_search:
+        cfg = replace(cfg, latent_search=False)
     result = run_fit(inputs, args.out, cfg, args.body, args.device, args.weights, args.skinning)
     ious = ", ".join(f"{k} {v:.3f}" for k, v in result.iou.items())
     print(f"dig fit: {args.out}: IoU {ious}; {result.seconds['total_s']:.1f} s "
@@ -170,5 +172,8 @@ def register(sub) -> None:
     p.add_argument("--collision-margin", type=float, default=None,
                    help="push draped garment points out of the body to this clearance, metres; 0: off "
                         "(default: FitConfig.collision_margin, 4 mm)")
+    p.add_argument("--no-latent-search", action="store_true",
+                   help="start every garment's z at the mean code (the paper) instead of the best of the mean "
+                        "code and each garment family's mean code")
     p.add_argument("--overwrite", action="store_true", help="allow a non-empty output folder")
     p.set_defaults(func=_cmd_fit)

@@ -185,3 +185,42 @@ def test_bad_inputs_one_line_and_no_output(tmp_path, tiny_weights):
             lines = [ln for ln in r.stderr.strip().splitlines() if ln.startswith("dig fit")]
             assert len(lines) == 1, r.stderr
         assert not out.exists() or not any(out.iterdir()), args
+
+
+class _SphereSDF(GarmentSDF):
+    """A sphere in the garment cube whose radius is 0.35 + z₀ (normalised units)."""
+
+    def forward(self, x, z):
+        return x.norm(dim=-1) - (0.35 + z[..., 0])
+
+
+def test_latent_search_starts_from_the_matching_family(anny_body):
+    """The mean code lies between two families; the search starts from the family whose
+    garment matches the target, and centres the latent regulariser there."""
+    from dig_models.garment_model import GarmentModel
+    from dig_models.meshing import MeshingConfig
+    from dig_models.skinning import closest_vertex_skinning
+    from fitting.fit import candidate_latents
+
+    lat = torch.zeros(4, 12)
+    lat[:, 0] = torch.tensor([-0.10, 0.12, -0.12, 0.10])
+    ids = ["g0_small", "g1_big", "g2_small", "g3_big"]
+    gm = GarmentModel("upper", _SphereSDF(GarmentSDFConfig(width=8)), lat, None, {"sdf": {"garment_ids": ids}})
+    cands = candidate_latents(gm)
+    assert [round(float(c[0]), 4) for c in cands] == [0.0, -0.11, 0.11]  # mean, then families in order
+    pose, transl = upright()
+    betas = torch.zeros(1, anny_body.num_betas)
+    with torch.no_grad():
+        out = anny_body(betas, pose, transl)
+        mesh = gm.canonical_mesh(cands[2], MeshingConfig(33, 17))
+        posed = closest_vertex_skinning(anny_body, mesh.vertices, betas, out)[0]
+    target = MaskRenderer(CAM, 3, 4).render_target(
+        [MeshInput(out.vertices[0], anny_body.faces, 0), MeshInput(posed, mesh.faces, 1)], spp=32)
+    cfg = FitConfig(resolution=64, mc_resolution=33, fit_mc_resolution=33, collision_margin=0.0)
+    f = Fitter(anny_body, {"upper": gm}, target, CAM, cfg,
+               init={"pose": pose[0].numpy(), "transl": transl[0].numpy(), "betas": betas[0].numpy()})
+    losses = f.choose_latents()["upper"]
+    assert int(np.argmin(losses)) == 2 and losses[2] < 0.7 * min(losses[0], losses[1]), losses
+    g = f.garments["upper"]
+    assert torch.allclose(g.z.detach(), cands[2]) and torch.allclose(g.z_prior, cands[2])
+    assert len(candidate_latents(GarmentModel("upper", gm.sdf, lat, None, {"sdf": {}}))) == 1  # no ids: the mean only
