@@ -6,6 +6,9 @@ ratio (IR, % of garment area inside the body) of each garment.
     .venv/bin/python benchmarks/fit.py [--example examples/tshirt_trousers] [--repeats 3] [--iters N]
         [--skinning both|learned|closest] [--set FIELD=VALUE ...]
 
+``latent_search_s`` is the whole search for the garments' starting codes; its marching cubes
+and renders are also counted in ``marching_cubes_s`` and ``render_s``.
+
 ``--set`` overrides any :class:`fitting.fit.FitConfig` field (e.g. ``--set spp=2
 --set max_garment_faces=6000``) to measure one idea against the defaults.
 """
@@ -25,7 +28,7 @@ from fitting.fit import FitConfig  # noqa: E402
 from fitting.fit_command import read_inputs, run_fit  # noqa: E402
 
 COMPONENTS = ("marching_cubes_s", "skinning_mlps_s", "sdf_s", "body_s", "render_s", "backward_s", "interp_s",
-              "collision_s")
+              "collision_s", "latent_search_s")
 
 
 def parse_overrides(items: list[str]) -> dict:
