@@ -8,6 +8,10 @@ Held-out (TEST HARD) draped frames are rendered to CIHP label maps + cameras + k
 * ``baseline``: garment only on the ground-truth body with closest-body-vertex skinning
   (SMPLicit-style, no learned skinning, no Δx_θ, no collision step).
 
+All three start each garment's z with the fit's latent search (the best of the mean code and
+the family mean codes, :meth:`fitting.fit.Fitter.choose_latents`), so the comparison is
+between the draping models, not between starting points.
+
 Per fit: CD (×10⁻⁴ m²) and NC (%) of the posed garment against the simulated one, IR (%) of
 the garment inside the fitted body, body MVE (mm) and the per-class IoU. Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks
