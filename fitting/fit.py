@@ -173,6 +173,9 @@ class FitConfig:
             (Default: True)
         latent_prior_centre: ``start``: the ‖z − z̄‖² regulariser is centred on the code the
             search chose; ``mean``: on the mean code. (Default: start)
+        latent_search_skinning: draping of the search's candidates: ``closest`` (closest body
+            vertex, no MLPs) or ``learned`` (w(x) and Δx_θ; on the longsleeve items it scored the
+            candidates in the same order, for ~1 s more per candidate). (Default: closest)
         extraction_threads: torch threads for re-extractions, 0: the process's thread count.
             Alone, the skinning field's 13,718-way softmax runs 1.3–1.7 s per 10k points on 2
             threads and 2.4 s on 1, but inside a fit (drjit's pool beside it, a loaded machine)
@@ -214,6 +217,12 @@ class FitConfig:
     latent_search: bool = True
     latent_prior_centre: str = "start"
     latent_search_skinning: str = "closest"
+
+    def __post_init__(self):
+        if self.latent_prior_centre not in ("start", "mean"):
+            raise ValueError(f"latent_prior_centre must be 'start' or 'mean', got {self.latent_prior_centre!r}")
+        if self.latent_search_skinning not in ("closest", "learned"):
+            raise ValueError(f"latent_search_skinning must be 'closest' or 'learned', got {self.latent_search_skinning!r}")
 
     def stage_iters(self, with_garments: bool = True) -> list[int]:
         """Iterations of each stage; without garments the last stage's share goes to ``body``."""
@@ -542,7 +551,7 @@ class Fitter:
         for name, g in self.garments.items():
             cands = candidate_latents(g.model)
             self.latent_candidate_names[name] = candidate_names(g.model)
-            losses = []
+            losses, best_mesh = [], current[name]
             for k, z in enumerate(cands):
                 m = current[name] if k == 0 else candidate_mesh(g, z)  # k = 0 is the mean code
                 if m is None:
@@ -557,7 +566,7 @@ class Fitter:
                 masks = renderer.render(meshes, seed=self.config.seed * 100003 + 7919 + k)
                 self.timing["render"] += time.perf_counter() - t
                 losses.append(float(soft_iou_loss(masks, target)))
-                if k == 0 or losses[-1] < min(losses[:-1]):
+                if losses[-1] < min(losses[:-1], default=math.inf):
                     best_mesh = m
             best = int(np.argmin(losses))
             current[name] = best_mesh
