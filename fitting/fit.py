@@ -25,17 +25,18 @@ iterations, this project's 2-core CPU machine while other jobs ran on it; second
 ±25 % with that load, and IoUs by ±0.05 between runs because drjit's scatter-add order is not
 deterministic):
 
-| | before | after (loaded) | session 3, idle | session 4, idle |
-|---|---|---|---|---|
-| total | 370 s | 61–77 s | 53.2 s | 45.9 s |
-| global / body / garments stages | 16 / 29 / 314 | 6–7 / 6–13 / 42–46 | 4.4 / 7.1 / 35.7 | 3.5 / 6.4 / 32.1 |
-| marching cubes / skinning MLPs / SDF | 61 / 38 / 33 | 9–10 / 11–15 / 0.6–0.8 | 8.2 / 8.9 / 0.6 | 6.2 / 7.8 / 0.4 |
-| render / backward / collision step | 32 / 154 / – | 10–14 / 23–30 / – | 7.2 / 18.5 / 0.9 | 6.7 / 16.8 / 0.9 |
+| | before | after (loaded) | session 3, idle | session 4, idle | session 5, idle |
+|---|---|---|---|---|---|
+| total | 370 s | 61–77 s | 53.2 s | 45.9 s | 47.6 s |
+| global / body / garments stages | 16 / 29 / 314 | 6–7 / 6–13 / 42–46 | 4.4 / 7.1 / 35.7 | 3.5 / 6.4 / 32.1 | 3.7 / 6.5 / 33.3 |
+| marching cubes / skinning MLPs / SDF | 61 / 38 / 33 | 9–10 / 11–15 / 0.6–0.8 | 8.2 / 8.9 / 0.6 | 6.2 / 7.8 / 0.4 | 8.9 / 6.5 / 0.4 |
+| render / backward / collision step | 32 / 154 / – | 10–14 / 23–30 / – | 7.2 / 18.5 / 0.9 | 6.7 / 16.8 / 0.9 | 6.8 / 15.6 / 0.9 |
 
-(The last two columns are ``benchmarks/fit.py --repeats 3``, median, on the example remade in
-session 3 with nothing else running; the closest-vertex baseline took 60.3 s and 45.0 s in the
-same runs. The ghost-free session-4 SDFs give smaller shells, the likely reason for the faster
-extractions.)
+(The last three columns are ``benchmarks/fit.py --repeats 3``, median, on the example remade in
+session 3 with nothing else running; the closest-vertex baseline took 60.3 s, 45.0 s and 46.6 s
+in the same runs. The ghost-free session-4 SDFs give smaller shells, the likely reason for the
+faster extractions. Session 5 adds the latent search, 3.1 s, whose marching cubes and renders
+are in those rows too.)
 
 What did it, largest first: torch on one thread while fitting (``torch_threads``; two
 OpenMP threads beside drjit's pool made a garment iteration 4× slower); the garment SDF
@@ -52,13 +53,15 @@ Latent search (``latent_search``): the soft IoU has local minima in z. From the 
 pair of trousers stopped at 3/4 length (a longer leg pays off only once it reaches the ankle),
 and the mean of shorts and trousers lies between the two. So the garment stage starts each z
 from the best of the mean code and each family's mean code (t-shirt, long sleeve, tank;
-trousers, shorts), one render each with the closest-vertex skinning (3.4 s per fit; scoring
-with the learned skinning chose the same codes). With the GT body fixed on the 10 items of
-``dig eval-synthetic --n 10`` (session-4 weights), lower CD fell from 16.5 to 7.3 ×1e-4 and IoU
-rose from 0.74 to 0.77 (trousers 0.62 → 0.76 and 0.62 → 0.70); upper stayed within run-to-run
-noise (CD 8.3 → 8.8, IoU 0.81 → 0.80). On the README example lower IoU went from 0.745 to
-0.911. Session 3 tried this with SDFs that had ghost sleeves and legs, and every candidate
-scored alike. Without a search, every garment starts at the mean code, as in the paper.
+trousers, shorts), one render each with the closest-vertex skinning (3.1–3.4 s per fit;
+scoring with the learned skinning chose the same codes). With the GT body fixed on the 10 items
+of ``dig eval-synthetic --n 10`` (session-4 weights), lower CD fell from 16.5 to 7.3 ×1e-4 and
+IoU rose from 0.74 to 0.77 (trousers 0.62 → 0.76 and 0.62 → 0.70); upper stayed within
+run-to-run noise (CD 8.3 → 8.8, IoU 0.81 → 0.80). On the README example lower IoU went from
+0.745 to 0.911. The closest-vertex baseline of eval-synthetic gains as much (lower CD 43.5 →
+9.0 on ``--n 20``; it uses the same search). Session 3 tried this with SDFs that had ghost
+sleeves and legs, and every candidate scored alike. Without a search, every garment starts at
+the mean code, as in the paper.
 
 Interpenetration: the learned draping alone leaves garments partly inside the body (its
 Δx_θ is one field per garment class, and wrong for an unseen garment or pose), and the
