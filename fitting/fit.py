@@ -58,8 +58,9 @@ scoring with the learned skinning chose the same codes). With the GT body fixed 
 of ``dig eval-synthetic --n 10`` (session-4 weights), lower CD fell from 16.5 to 7.3 ×1e-4 and
 IoU rose from 0.74 to 0.77 (trousers 0.62 → 0.76 and 0.62 → 0.70); upper stayed within
 run-to-run noise (CD 8.3 → 8.8, IoU 0.81 → 0.80). On the README example lower IoU went from
-0.745 to 0.911. The closest-vertex baseline of eval-synthetic gains as much (lower CD 43.5 →
-9.0 on ``--n 20``; it uses the same search). Session 3 tried this with SDFs that had ghost
+0.745 to 0.911. The closest-vertex baseline of eval-synthetic uses the same search and gains
+even more: its lower CD was 43.5 without it (session 4, ``--n 10``) and is 9.0 with it
+(session 5, ``--n 20``, new SDFs), against ours 16.5 and 8.9. Session 3 tried this with SDFs that had ghost
 sleeves and legs, and every candidate scored alike. Without a search, every garment starts at
 the mean code, as in the paper.
 
