@@ -60,9 +60,9 @@ IoU rose from 0.74 to 0.77 (trousers 0.62 → 0.76 and 0.62 → 0.70); upper sta
 run-to-run noise (CD 8.3 → 8.8, IoU 0.81 → 0.80). On the README example lower IoU went from
 0.745 to 0.911. The closest-vertex baseline of eval-synthetic uses the same search and gains
 even more: its lower CD was 43.5 without it (session 4, ``--n 10``) and is 9.0 with it
-(session 5, ``--n 20``, new SDFs), against ours 16.5 and 8.9. Session 3 tried this with SDFs that had ghost
-sleeves and legs, and every candidate scored alike. Without a search, every garment starts at
-the mean code, as in the paper.
+(session 5, ``--n 20``, new SDFs), against ours 16.5 and 8.9. Session 3 tried this with SDFs
+that had ghost sleeves and legs, and every candidate scored alike. Without a search, every
+garment starts at the mean code, as in the paper.
 
 Interpenetration: the learned draping alone leaves garments partly inside the body (its
 Δx_θ is one field per garment class, and wrong for an unseen garment or pose), and the
@@ -545,11 +545,10 @@ class Fitter:
                 posed = drape(self.body, inputs, p.betas, p.pose, out, v[None], g.model.skinning.pose_displacement)[0]
             else:
                 posed = drape(self.body, closest_vertex_inputs(self.body, v), p.betas, p.pose, out, v[None])[0]
-            if self._collider is not None:
-                self._collider.update(out.vertices[0])
-                posed = self._collider.push(posed)
-            return f, posed
+            return f, posed if self._collider is None else self._collider.push(posed)
 
+        if self._collider is not None:
+            self._collider.update(out.vertices[0])
         for name, g in self.garments.items():
             current[name] = candidate_mesh(g, g.z.detach())
         for name, g in self.garments.items():
@@ -797,8 +796,8 @@ class Fitter:
         self.seconds.update({f"{k}_s": v for k, v in self.timing.items()})
         return FitResult(detached, self.garments, out.vertices[0].detach(), {k: v.detach() for k, v in posed.items()},
                          fitted_camera, masks, self.target, ious, self.history, dict(self.seconds), ir,
-                         {k: {"losses": [x if math.isfinite(x) else None for x in v], "chosen": int(np.argmin(v)), "candidates": self.latent_candidate_names[k]}
-                          for k, v in self.latent_scores.items()})
+                         {k: {"losses": [x if math.isfinite(x) else None for x in v], "chosen": int(np.argmin(v)),
+                              "candidates": self.latent_candidate_names[k]} for k, v in self.latent_scores.items()})
 
 
 def candidate_latents(model: GarmentModel) -> list[torch.Tensor]:
