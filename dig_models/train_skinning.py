@@ -296,6 +296,41 @@ def prepare_sequence(seq: dict, model, body, canonical_query, cfg: DeformTrainCo
                     pairs=torch.from_numpy(pairs))
 
 
+def _prepared_sequences(run_dir: Path, seqs: list[dict], model, body, canonical_query, cfg: DeformTrainConfig,
+                        blend_path, progress: bool) -> list[_SeqData]:
+    """:func:`prepare_sequence` of every sequence, cached in ``run_dir/prepared.pt``.
+
+    The w(x) pass over each sequence's template and shell points is the slow part of a deform
+    run's start (7–12 min for 48 garments on this machine's CPU); a resumed run loads it instead. The cache is
+    used only when the blend file, the sequences' files and the settings that shape it are
+    unchanged; otherwise it is recomputed and replaced (written atomically)."""
+    import hashlib
+
+    import torch
+    from tqdm import tqdm
+
+    def stamp(path: Path) -> list:
+        st = path.stat()
+        return [path.name, st.st_size, st.st_mtime_ns]
+
+    key = {"format": 1, "blend": hashlib.sha256(Path(blend_path).read_bytes()).hexdigest(),
+           "sequences": [[s["id"], *(stamp(Path(s["path"]) / f) for f in ("frames.npz", "skin_targets.npz"))]
+                         for s in seqs],
+           "order_min_gap": cfg.order_min_gap, "seed": cfg.seed, "body": body.name}
+    path = run_dir / "prepared.pt"
+    if path.is_file():
+        try:
+            cached = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception:  # a truncated cache is recomputed, not fatal
+            cached = None
+        if cached is not None and cached.get("key") == key:
+            return [_SeqData(**d) for d in cached["data"]]
+    data = [prepare_sequence(s, model, body, canonical_query, cfg)
+            for s in tqdm(seqs, desc="prepare", unit="seq", disable=not progress, leave=False)]
+    atomic_torch_save({"key": key, "data": [vars(d) for d in data]}, path)
+    return data
+
+
 def deform_step_loss(model, body, posed_query, sd: _SeqData, frames: torch.Tensor, cfg: DeformTrainConfig,
                      rng: np.random.Generator) -> dict[str, torch.Tensor]:
     """The loss of Eq. 11 on some frames of one sequence."""
@@ -363,8 +398,7 @@ def train_deform(cfg: DeformTrainConfig, data_dir, run_dir, out, blend_path, bod
         canon = body(torch.zeros(1, body.num_betas))
     canonical_query = MeshQuery(canon.canonical_vertices[0].numpy(), body.faces.numpy())
     posed_query = MeshQuery(canon.canonical_vertices[0].numpy(), body.faces.numpy())
-    data = [prepare_sequence(s, model, body, canonical_query, cfg)
-            for s in tqdm(seqs, desc="prepare", unit="seq", disable=not progress, leave=False)]
+    data = _prepared_sequences(Path(run_dir), seqs, model, body, canonical_query, cfg, blend_path, progress)
     opt = torch.optim.Adam(model.pose_displacement.parameters(), lr=cfg.lr)
     sched = _schedule(opt, cfg.steps)
     tr = _Trainer(Path(run_dir), ids, cfg, {"pose_displacement": model.pose_displacement}, opt, sched, resume,

@@ -118,11 +118,16 @@ def test_blend_then_deform_learn_resume_and_load(tiny_data, tmp_path, anny_body)
     err_before, err_after = _train_error(tiny_data, blend_file, body), _train_error(tiny_data, out, body)
     assert err_after < 0.95 * err_before, (err_before, err_after)
 
-    # interrupted at step 15 and resumed: the same Δx_θ as the uninterrupted run
+    # interrupted at step 15 and resumed: the same Δx_θ as the uninterrupted run; the resumed
+    # run takes the prepared sequences from the run folder's cache
     train_deform(dcfg, tiny_data, tmp_path / "d2", tmp_path / "d2" / "x.safetensors", blend_file, body,
                  progress=False, stop_at=15)
+    cache = tmp_path / "d2" / "prepared.pt"
+    assert cache.is_file()
+    cached_at = cache.stat().st_mtime_ns
     train_deform(dcfg, tiny_data, tmp_path / "d2", tmp_path / "d2" / "y.safetensors", blend_file, body,
                  progress=False, resume=True)
+    assert cache.stat().st_mtime_ns == cached_at  # loaded, not recomputed
     a = torch.load(tmp_path / "d" / "checkpoint.pt", weights_only=False)["modules"]["pose_displacement"]
     b = torch.load(tmp_path / "d2" / "checkpoint.pt", weights_only=False)["modules"]["pose_displacement"]
     for k in a:
