@@ -376,7 +376,6 @@ def train_deform(cfg: DeformTrainConfig, data_dir, run_dir, out, blend_path, bod
                  time_limit: float | None = None) -> dict:
     """Train Δx_θ with w(x) from ``blend_path`` frozen; write the full skinning file to ``out``."""
     import torch
-    from tqdm import tqdm
 
     from data.mesh_queries import MeshQuery
     from dig_models.garment_model import load_skinning, save_skinning

@@ -82,7 +82,7 @@ def evaluate_fit(out_dir: Path, truth: dict, garment: str, body) -> dict:
 
 
 def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resolution: int,
-             variants: tuple[str, ...] = VARIANTS) -> dict:
+             variants: tuple[str, ...] = VARIANTS, latent_search: bool = True) -> dict:
     import torch
     from tqdm import tqdm
 
@@ -97,7 +97,15 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
     if not (data_dir / "index.json").is_file():
         raise FileNotFoundError(f"{data_dir}: no dataset here (index.json missing); run `dig data make`")
     body = load_body_model("anny")
-    cfg = FitConfig(seed=seed, resolution=resolution)
+    cfg = FitConfig(seed=seed, resolution=resolution, latent_search=latent_search)
+    settings = out_dir / "settings.json"
+    if settings.is_file():  # resumed: the items already fitted must have been fitted the same way
+        before = json.loads(settings.read_text()).get("latent_search", True)
+        if before != latent_search:
+            raise ValueError(f"{settings}: this folder was fitted with latent_search={before}; use another --out")
+    else:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        _atomic_json(settings, {"latent_search": latent_search})
     if iters:
         cfg = replace(cfg, iters=iters)
     camera = Camera(2.0 * resolution, 2.0 * resolution, resolution / 2, resolution / 2, resolution, resolution)
@@ -194,7 +202,8 @@ def _cmd(args) -> int:
     for v in variants:
         if v not in VARIANTS:
             raise ValueError(f"--variants: unknown fit {v!r}; expected some of {', '.join(VARIANTS)}")
-    summary = run_eval(args.n, args.out, args.data, args.iters, args.seed, args.resolution, variants)
+    summary = run_eval(args.n, args.out, args.data, args.iters, args.seed, args.resolution, variants,
+                       latent_search=not args.no_latent_search)
     print(table_markdown(summary, args.n))
     return 0
 
@@ -228,4 +237,6 @@ def register(sub) -> None:
     p.add_argument("--variants", default=",".join(VARIANTS),
                    help="fits per item, comma-separated (default all: ours, ours_gt_body, baseline); a rerun "
                         "fits only the variants an item's results.json lacks")
+    p.add_argument("--no-latent-search", action="store_true",
+                   help="every fit starts z at the mean code (as `dig fit --no-latent-search`), for the A/B")
     p.set_defaults(func=_cmd)

@@ -54,8 +54,9 @@ pair of trousers stopped at 3/4 length (a longer leg pays off only once it reach
 and the mean of shorts and trousers lies between the two. So the garment stage starts each z
 from the best of the mean code and each family's mean code (t-shirt, long sleeve, tank;
 trousers, shorts), one render each with the closest-vertex skinning (3.1–3.4 s per fit;
-scoring with the learned skinning chose the same codes). With the GT body fixed on the 10 items
-of ``dig eval-synthetic --n 10`` (session-4 weights), lower CD fell from 16.5 to 7.3 ×1e-4 and
+scoring with the learned skinning ranked the candidates the same on the one item compared). With the GT body fixed on the 10 items
+of ``dig eval-synthetic --n 10 --variants ours_gt_body [--no-latent-search]`` (session-4
+weights), lower CD fell from 16.5 to 7.3 ×1e-4 and
 IoU rose from 0.74 to 0.77 (trousers 0.62 → 0.76 and 0.62 → 0.70); upper stayed within
 run-to-run noise (CD 8.3 → 8.8, IoU 0.81 → 0.80). On the README example lower IoU went from
 0.745 to 0.911. The closest-vertex baseline of eval-synthetic uses the same search and gains
@@ -178,8 +179,8 @@ class FitConfig:
         latent_prior_centre: ``start``: the ‖z − z̄‖² regulariser is centred on the code the
             search chose; ``mean``: on the mean code. (Default: start)
         latent_search_skinning: draping of the search's candidates: ``closest`` (closest body
-            vertex, no MLPs) or ``learned`` (w(x) and Δx_θ; on the longsleeve items it scored the
-            candidates in the same order, for ~1 s more per candidate). (Default: closest)
+            vertex, no MLPs) or ``learned`` (w(x) and Δx_θ; on the one item compared, a long
+            sleeve, it ranked the candidates the same, for ~1 s more per candidate). (Default: closest)
         extraction_threads: torch threads for re-extractions, 0: the process's thread count.
             Alone, the skinning field's 13,718-way softmax runs 1.3–1.7 s per 10k points on 2
             threads and 2.4 s on 1, but inside a fit (drjit's pool beside it, a loaded machine)

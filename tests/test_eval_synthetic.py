@@ -39,3 +39,6 @@ def test_eval_synthetic_fits_and_fills_in_missing_variants(one_item_data, tiny_w
     assert (item / "fit_ours_gt_body" / "report.json").stat().st_mtime_ns == before  # not fitted again
     md = table_markdown(s, 1)
     assert "| baseline/upper |" in md and "centred MVE" in md
+    # a folder fitted with the latent search is not resumed without it (the items would mix)
+    with pytest.raises(ValueError, match="latent_search=True"):
+        run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48, latent_search=False)
