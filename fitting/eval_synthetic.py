@@ -13,7 +13,10 @@ the family mean codes, :meth:`fitting.fit.Fitter.choose_latents`), so the compar
 between the draping models, not between starting points.
 
 Per fit: CD (×10⁻⁴ m²) and NC (%) of the posed garment against the simulated one, IR (%) of
-the garment inside the fitted body, body MVE (mm) and the per-class IoU. Items are resumable:
+the garment inside the fitted body, body MVE (mm) and the per-class IoU. The ``truth`` row is
+the IR of the simulated garment on its own body: where the body overlaps itself (thighs pressed
+together) the simulated cloth is inside the other part too, and a fit's IR is read against it.
+Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks
 (so removing a variant's entry from an item's ``results.json`` redoes just that fit).
 """
@@ -81,6 +84,14 @@ def evaluate_fit(out_dir: Path, truth: dict, garment: str, body) -> dict:
     return res
 
 
+def truth_metrics(truth: dict, garment: str, body) -> dict:
+    """IR (%) of the simulated garment inside its own (ground-truth) body."""
+    from dig_models.metrics import interpenetration_ratio
+
+    return {"ir": interpenetration_ratio(truth[f"{garment}_vertices"], truth[f"{garment}_faces"],
+                                         truth["body_vertices"], body.faces.numpy())}
+
+
 def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resolution: int,
              variants: tuple[str, ...] = VARIANTS, latent_search: bool = True) -> dict:
     import torch
@@ -117,6 +128,9 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
         rec = json.loads(done.read_text()) if done.exists() else None
         todo = [v for v in variants if rec is None or v not in rec]
         if not todo:  # resumed: nothing left to fit here
+            if "truth" not in rec:  # folders written before the truth row
+                rec["truth"] = truth_metrics(dict(np.load(item / "truth.npz")), rec["garment"], body)
+                _atomic_json(done, rec)
             results.append(rec)
             continue
         seq = load_sequence(data_dir / seq_id)
@@ -132,6 +146,7 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
         _atomic_json(item / "init_truth.json", {"betas": truth["betas"][0].tolist(), "pose": truth["pose"][0].tolist(),
                                                 "transl": truth["transl"][0].tolist()})
         rec = rec or {"item": item.name, "sequence": seq_id, "frame": frame, "garment": garment}
+        rec["truth"] = truth_metrics(truth, garment, body)
         for variant in todo:
             init = "init_perturbed.json" if variant == "ours" else "init_truth.json"
             inputs = read_inputs(str(item / "seg.png"), "cihp", camera=str(item / "camera.json"),
@@ -162,7 +177,7 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
 def summarise(results: list[dict]) -> dict:
     """Mean of each metric per variant and garment class."""
     out: dict = {}
-    for variant in VARIANTS:
+    for variant in VARIANTS + ("truth",):
         for garment in ("upper", "lower"):
             rows = [r[variant] for r in results if r["garment"] == garment and variant in r]
             if not rows:
@@ -192,7 +207,8 @@ def table_markdown(summary: dict, n: int) -> str:
             continue
         lines.append(f"| {key} | {fmt(d.get('cd_1e4'))} | {fmt(d.get('nc'), 1)} | {fmt(d.get('ir'))} | "
                      f"{fmt(d.get('mve_mm'), 1)} | {fmt(d.get('mve_centred_mm'), 1)} | {fmt(d.get('mean_iou'), 3)} | {fmt(d.get('seconds'), 1)} | {d['n']} |")
-    lines += ["", f"Initial (perturbed) body MVE: {fmt(summary.get('init_mve_mm'), 1)} mm, centred "
+    lines += ["", "truth: the simulated garment on its own body (only its IR applies).", "",
+              f"Initial (perturbed) body MVE: {fmt(summary.get('init_mve_mm'), 1)} mm, centred "
               f"{fmt(summary.get('init_mve_centred_mm'), 1)} mm (both bodies moved to their vertex centroid).", ""]
     return "\n".join(lines)
 

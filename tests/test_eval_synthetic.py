@@ -19,7 +19,7 @@ def one_item_data(tmp_path_factory, anny_body):
     return root
 
 
-def test_eval_synthetic_fits_and_fills_in_missing_variants(one_item_data, tiny_weights, tmp_path, monkeypatch):  # noqa: F811
+def test_eval_synthetic_fits_and_fills_in_missing_variants(one_item_data, tiny_weights, tmp_path, monkeypatch, anny_body):  # noqa: F811
     from fitting.eval_synthetic import run_eval, table_markdown
 
     monkeypatch.setenv("DIG_WEIGHTS_DIR", str(tiny_weights))
@@ -32,13 +32,18 @@ def test_eval_synthetic_fits_and_fills_in_missing_variants(one_item_data, tiny_w
     assert r["mve_mm"] == pytest.approx(0.0, abs=1e-3) and r["mve_centred_mm"] == pytest.approx(0.0, abs=1e-3)
     assert np.isfinite(r["cd_1e4"]) and 0.0 <= r["ir"] <= 100.0 and set(r["iou"]) == {"body", "upper"}
     assert rec["init_mve_mm"] > rec["init_mve_centred_mm"] > 0.0  # the perturbed start, raw and centred
+    # the truth row: the simulated garment's IR on its own body, by the same metric code
+    from dig_models.metrics import interpenetration_ratio
+    t = np.load(item / "truth.npz")
+    assert rec["truth"]["ir"] == pytest.approx(interpenetration_ratio(t["upper_vertices"], t["upper_faces"],
+                                                                      t["body_vertices"], anny_body.faces.numpy()))
     before = (item / "fit_ours_gt_body" / "report.json").stat().st_mtime_ns
     s = run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48, variants=("ours_gt_body", "baseline"))
     rec2 = json.loads((item / "results.json").read_text())
     assert rec2["ours_gt_body"] == rec["ours_gt_body"] and "baseline" in rec2
     assert (item / "fit_ours_gt_body" / "report.json").stat().st_mtime_ns == before  # not fitted again
     md = table_markdown(s, 1)
-    assert "| baseline/upper |" in md and "centred MVE" in md
+    assert "| baseline/upper |" in md and "| truth/upper |" in md and "centred MVE" in md
     # a folder fitted with the latent search is not resumed without it (the items would mix)
     with pytest.raises(ValueError, match="latent_search=True"):
         run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48, latent_search=False)
