@@ -74,6 +74,8 @@ class FitJob:
     body: str = "anny"
     weights: str | None = None
     skinning: str = "learned"
+    collision_margin: float | None = None  # None: FitConfig's default
+    latent_search: bool = True
 
 
 # ---------------------------------------------------------------------------------------------
@@ -273,8 +275,7 @@ def fit_payload(name: str, payload: dict, options: dict, job: FitJob, threads: i
         logger.info("item %s on %s (pid %d, %d threads): options %s", name, os.uname().nodename, os.getpid(),
                     threads, options)
         setup_worker(threads, job.device)
-        from fitting.fit import FitConfig
-        from fitting.fit_command import read_inputs, run_fit
+        from fitting.fit_command import fit_config, read_inputs, run_fit
 
         local = {}
         for role, (orig, data) in payload.items():
@@ -288,9 +289,7 @@ def fit_payload(name: str, payload: dict, options: dict, job: FitJob, threads: i
         inputs = read_inputs(local["seg"], opt["labels"], local.get("photo"), local.get("inst"), opt.get("person"),
                              local.get("keypoints"), local.get("camera"), None, opt["garments"])
         inputs = replace(inputs, source=payload["seg"][0])
-        cfg = replace(FitConfig(), seed=opt["seed"], resolution=opt["resolution"])
-        if opt["iters"] is not None:
-            cfg = replace(cfg, iters=opt["iters"])
+        cfg = fit_config(opt["iters"], opt["resolution"], opt["seed"], job.collision_margin, job.latent_search)
         result = run_fit(inputs, str(tmp / "out"), cfg, job.body, job.device, job.weights, job.skinning,
                          show_progress=False)
         files = {p.name: p.read_bytes() for p in sorted((tmp / "out").iterdir()) if p.is_file()}
@@ -582,14 +581,15 @@ def run_batch(items: list[BatchItem], out: str | Path, job: FitJob = FitJob(), w
 def _cmd_batch(args) -> int:
     import sys
 
-    if args.iters is not None and args.iters < 1:
-        raise ValueError(f"--iters must be >= 1, got {args.iters}")
+    from fitting.fit_command import fit_config
+
+    fit_config(args.iters, args.resolution, args.seed, args.collision_margin)  # bad flags fail before DIR is touched
     items = list_items(args.input)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out}: exists and is not a folder")
     job = FitJob(args.labels, args.garments, args.iters, args.resolution, args.seed, args.device, args.body,
-                 args.weights, args.skinning)
+                 args.weights, args.skinning, args.collision_margin, not args.no_latent_search)
     summary = run_batch(items, out, job, args.workers, args.ray, show_progress=not args.no_progress)
     print(f"dig batch: {summary.line(out)}", file=sys.stderr if summary.failed else sys.stdout)
     return 1 if summary.failed else 0
@@ -597,6 +597,8 @@ def _cmd_batch(args) -> int:
 
 def register(sub) -> None:
     """Add ``dig batch`` to the CLI."""
+    from fitting.fit_command import add_fit_config_flags
+
     p = sub.add_parser("batch", help="fit a folder or manifest of segmented photos (resumable; local pool or Ray)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("input", help="folder with one sub-folder per item (seg.png, photo.jpg|png, inst.png, "
@@ -617,5 +619,6 @@ def register(sub) -> None:
     p.add_argument("--weights", help="folder with {class}_sdf/_skinning.safetensors (default: shipped); "
                                      "with Ray it must exist on every machine")
     p.add_argument("--skinning", default="learned", choices=("learned", "closest"))
+    add_fit_config_flags(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_batch)

@@ -118,28 +118,43 @@ def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", d
     return result
 
 
-def _cmd_fit(args) -> int:
+def fit_config(iters: int | None = None, resolution: int = 256, seed: int = 0,
+               collision_margin: float | None = None, latent_search: bool = True):
+    """The FitConfig of the `dig fit` / `dig batch` flags (None: FitConfig's default), validated."""
     from fitting.fit import FitConfig
 
+    cfg = FitConfig()
+    if iters is not None:
+        if iters < 1:
+            raise ValueError(f"--iters must be >= 1, got {iters}")
+        cfg = replace(cfg, iters=iters)
+    if resolution < 16:
+        raise ValueError(f"--resolution must be >= 16 pixels, got {resolution}")
+    cfg = replace(cfg, seed=seed, resolution=resolution, latent_search=bool(latent_search))
+    if collision_margin is not None:
+        if not collision_margin >= 0:
+            raise ValueError(f"--collision-margin must be >= 0 metres, got {collision_margin}")
+        cfg = replace(cfg, collision_margin=collision_margin)
+    return cfg
+
+
+def add_fit_config_flags(p) -> None:
+    """The flags :func:`fit_config` reads, shared by `dig fit` and `dig batch`."""
+    p.add_argument("--collision-margin", type=float, default=None,
+                   help="push draped garment points out of the body to this clearance, metres; 0: off "
+                        "(default: FitConfig.collision_margin, 4 mm)")
+    p.add_argument("--no-latent-search", action="store_true",
+                   help="start every garment's z at the mean code (the paper) instead of the best of the mean "
+                        "code and each garment family's mean code")
+
+
+def _cmd_fit(args) -> int:
     out = Path(args.out)
     if out.exists() and any(out.iterdir()) and not args.overwrite:
         raise ValueError(f"{out}: output folder is not empty (use --overwrite to replace its files)")
     inputs = read_inputs(args.seg, args.labels, args.image, args.instances, args.person, args.keypoints, args.camera,
                          args.body_init, args.garments)
-    cfg = FitConfig()
-    if args.iters is not None:
-        if args.iters < 1:
-            raise ValueError(f"--iters must be >= 1, got {args.iters}")
-        cfg = replace(cfg, iters=args.iters)
-    if args.resolution < 16:
-        raise ValueError(f"--resolution must be >= 16 pixels, got {args.resolution}")
-    cfg = replace(cfg, seed=args.seed, resolution=args.resolution)
-    if args.collision_margin is not None:
-        if not args.collision_margin >= 0:
-            raise ValueError(f"--collision-margin must be >= 0 metres, got {args.collision_margin}")
-        cfg = replace(cfg, collision_margin=args.collision_margin)
-    if args.no_latent_search:
-        cfg = replace(cfg, latent_search=False)
+    cfg = fit_config(args.iters, args.resolution, args.seed, args.collision_margin, not args.no_latent_search)
     result = run_fit(inputs, args.out, cfg, args.body, args.device, args.weights, args.skinning)
     ious = ", ".join(f"{k} {v:.3f}" for k, v in result.iou.items())
     print(f"dig fit: {args.out}: IoU {ious}; {result.seconds['total_s']:.1f} s "
@@ -169,11 +184,6 @@ def register(sub) -> None:
     p.add_argument("--weights", help="folder with {class}_sdf/_skinning.safetensors (default: shipped)")
     p.add_argument("--skinning", default="learned", choices=("learned", "closest"),
                    help="learned skinning field, or the closest-body-vertex baseline")
-    p.add_argument("--collision-margin", type=float, default=None,
-                   help="push draped garment points out of the body to this clearance, metres; 0: off "
-                        "(default: FitConfig.collision_margin, 4 mm)")
-    p.add_argument("--no-latent-search", action="store_true",
-                   help="start every garment's z at the mean code (the paper) instead of the best of the mean "
-                        "code and each garment family's mean code")
+    add_fit_config_flags(p)
     p.add_argument("--overwrite", action="store_true", help="allow a non-empty output folder")
     p.set_defaults(func=_cmd_fit)

@@ -144,7 +144,9 @@ def test_kill_9_then_rerun_loses_nothing_and_repeats_nothing(tmp_path, good_item
             os.killpg(p.pid, signal.SIGKILL)
     before = markers(out)
     assert 1 <= len(before) < 4, before  # killed with work finished and work left
-    r = dig("batch", str(src), "--out", str(out), "--workers", "1", *TINY)
+    # the rerun's fit flags reach the items it fits (the `dig fit` flags, shared)
+    r = dig("batch", str(src), "--out", str(out), "--workers", "1", *TINY, "--no-latent-search",
+            "--collision-margin", "0.002")
     assert r.returncode == 0, r.stderr
     n = len(before)
     assert f"4 ok ({4 - n} fitted, {n} skipped as complete), 0 failed" in r.stdout, r.stdout
@@ -153,6 +155,9 @@ def test_kill_9_then_rerun_loses_nothing_and_repeats_nothing(tmp_path, good_item
     assert {k: after[k] for k in before} == before  # done before the kill: not done again
     assert len({m["run"] for m in after.values()}) == 2
     assert all((out / k / "report.json").is_file() for k in after)
+    for k in set(after) - set(before):
+        cfg = json.loads((out / k / "report.json").read_text())["config"]
+        assert cfg["latent_search"] is False and cfg["collision_margin"] == 0.002
     assert not (out / ".partial").exists()
     assert {r["status"] for r in read_summary(out).values()} == {"ok"}
 
@@ -240,6 +245,9 @@ def test_cli_bad_input_one_line_no_output(tmp_path):
     assert r.returncode == 1 and r.stderr.strip().splitlines()[-1].startswith(
         "dig batch: error: --ray 127.0.0.1:1: cannot start or join a Ray cluster (nothing answers at 127.0.0.1:1")
     assert not (tmp_path / "out").exists()  # checked before DIR is made
+    r = dig("batch", str(tmp_path / "empty"), "--out", str(tmp_path / "out"), "--collision-margin", "-1")
+    assert r.returncode == 1 and r.stderr.strip() == "dig batch: error: --collision-margin must be >= 0 metres, got -1.0"
+    assert not (tmp_path / "out").exists()
 
 
 def test_one_driver_per_output_folder(tmp_path):
