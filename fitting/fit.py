@@ -16,9 +16,12 @@ Stages (measured on the shipped example, see benchmarks/fit.py):
 
 Garments are re-extracted by marching cubes every ``reextract_every`` iterations of the
 garment stage; between re-extractions, the vertices carry ∂x/∂z = −n ∂f/∂z
-(:func:`dig_models.meshing.differentiable_surface`) and the per-point skinning inputs are
+(:func:`dig_models.meshing.differentiable_surface`) and follow z to first order,
+x − n (f(x, z) − f(x, z_e)) (``surface_tracking``), and the per-point skinning inputs are
 cached (:class:`dig_models.skinning.DrapeInputs`), so an iteration costs one body pass,
-one render and its backward, and an SDF pass at the vertices the backward reaches.
+one render and its backward, and one SDF pass over the garment vertices. Without the
+tracking the mesh stood still for 10 Adam steps and the loss only moved at re-extractions, in
+jumps: on a deep-squat shorts item the fit ended on a jump up (IoU 0.57 against 0.86 with it).
 
 Speed (``dig fit`` of ``examples/tshirt_trousers``, 256², body + two garments, 150
 iterations, this project's 2-core CPU machine while other jobs ran on it; seconds vary by
@@ -166,6 +169,11 @@ class FitConfig:
         lazy_sdf: evaluate the garment SDF only in the backward pass and only at vertices whose
             gradient is non-zero (:func:`lazy_surface`); False: at every vertex in the forward
             pass (:func:`dig_models.meshing.differentiable_surface`). (Default: True)
+        surface_tracking: between re-extractions the vertices follow z to first order,
+            x − n (f(x, z) − f(x, z_e)) with z_e the code at the last extraction (one SDF pass over
+            the vertices per iteration); False: they stay where marching cubes put them and only
+            carry the gradient, so ``reextract_every`` Adam steps are taken on one frozen mesh and
+            the loss only changes at re-extractions. (Default: True)
         torch_threads: torch threads while fitting, 0: unchanged. The loop's tensors are small;
             two OpenMP threads beside drjit's pool (and other jobs) on 2 cores made a garment
             iteration 2.8 s instead of 0.7 s. (Default: 1)
@@ -217,6 +225,7 @@ class FitConfig:
     body_free_under_garments: bool = True
     collision_margin: float = 0.004
     lazy_sdf: bool = True
+    surface_tracking: bool = True
     torch_threads: int = 1
     extraction_threads: int = 1
     latent_search: bool = True
@@ -313,6 +322,7 @@ class GarmentState:
     vertices: torch.Tensor | None = None  # (V, 3) canonical metres of the last extraction
     faces: torch.Tensor | None = None
     normals_n: torch.Tensor | None = None  # (V, 3) ∇f in normalised space
+    f_extracted: torch.Tensor | None = None  # (V,) f(x, z_e) at the extraction (≈ 0: on the surface)
     inputs: DrapeInputs | None = None
     extractions: int = 0
     cache: DrapeInputs | None = None      # skinning inputs of every point evaluated so far
@@ -460,11 +470,12 @@ class Fitter:
             return
         t = time.perf_counter()
         xn = normalize(mesh.vertices, g.model.garment_class)
-        _, grad = g.model.sdf.value_and_normal(xn, g.z.detach())
+        f0, grad = g.model.sdf.value_and_normal(xn, g.z.detach())
         with torch.no_grad():
             g.inputs = self._skinning_inputs(g, mesh.vertices)
         self.timing["skinning_mlps"] += time.perf_counter() - t
         g.vertices, g.faces, g.normals_n = mesh.vertices, mesh.faces, grad.detach()
+        g.f_extracted = f0.detach().reshape(-1)
         g.extractions += 1
 
     def _skinning_inputs(self, g: GarmentState, points: torch.Tensor) -> DrapeInputs:
@@ -509,7 +520,10 @@ class Fitter:
             return g.vertices[None]
         t = time.perf_counter()
         xn = normalize(g.vertices, g.model.garment_class)
-        if self.config.lazy_sdf:
+        if self.config.surface_tracking:
+            n = torch.nn.functional.normalize(g.normals_n, dim=-1)
+            xs = xn - n * (g.model.sdf(xn, g.z).reshape(-1) - g.f_extracted)[:, None]
+        elif self.config.lazy_sdf:
             xs = lazy_surface(g.model.sdf, xn, g.z, g.normals_n, self.timing)
         else:
             xs = differentiable_surface(xn, g.model.sdf(xn, g.z), g.normals_n)

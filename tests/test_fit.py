@@ -224,3 +224,36 @@ def test_latent_search_starts_from_the_matching_family(anny_body):
     g = f.garments["upper"]
     assert torch.allclose(g.z.detach(), cands[2]) and torch.allclose(g.z_prior, cands[2])
     assert len(candidate_latents(GarmentModel("upper", gm.sdf, lat, None, {"sdf": {}}))) == 1  # no ids: the mean only
+
+
+def test_surface_tracking_moves_vertices_with_z_between_extractions(anny_body):
+    """Sphere of radius 0.35 + z₀: after an extraction, changing z moves the tracked vertices onto
+    the new sphere (first order is exact for a sphere), keeps ∂x/∂z = −n ∂f/∂z, and leaves them
+    in place without tracking."""
+    from dig_models.garment_model import GarmentModel
+    from dig_models.garment_space import normalize
+
+    gm = GarmentModel("upper", _SphereSDF(GarmentSDFConfig(width=8)), torch.zeros(1, 12), None, {"sdf": {}})
+    pose, transl = upright()
+    init = {"pose": pose[0].numpy(), "transl": transl[0].numpy(), "betas": np.zeros(anny_body.num_betas)}
+    target = torch.zeros(64, 64, 4)
+    target[16:48, 24:40, 0] = 1.0  # a person's box (only the initial placement reads it)
+    for tracking in (True, False):
+        cfg = FitConfig(resolution=64, mc_resolution=33, fit_mc_resolution=33, collision_margin=0.0,
+                        surface_tracking=tracking)
+        f = Fitter(anny_body, {"upper": gm}, target, CAM, cfg, init=init)
+        g = f.garments["upper"]
+        f._extract(g)
+        x0 = g.vertices.clone()
+        with torch.no_grad():
+            g.z[0] += 0.05
+        g.z.requires_grad_(True)
+        x = f._garment_points(g, with_latent_grad=True)[0]
+        r = normalize(x, "upper").norm(dim=-1)
+        if tracking:
+            r_mc = normalize(x0, "upper").norm(dim=-1)  # marching cubes' radius, up to interpolation error
+            assert torch.allclose(r - r_mc, torch.full_like(r, 0.05), atol=1e-4)
+        else:
+            assert torch.equal(x.detach(), x0)
+        (gz,) = torch.autograd.grad(r.sum(), g.z)  # d|x|/dz₀ = 1 per vertex, in normalised units
+        assert gz[0] == pytest.approx(len(r), rel=1e-3) and gz[1:].abs().max() < 1e-6
