@@ -50,7 +50,7 @@ def run_line(run_dir: Path) -> str | None:
     fin = ", ".join(f"{k} {v:.4g}" for k, v in s.get("final", {}).items())
     done = "complete" if s.get("complete", True) else "stopped early"
     return (f"- `{s.get('command', '?')}` — {', '.join(extra)}; {s['steps']} steps ({done}) in "
-            f"{s['seconds'] / 60:.1f} min on 1 thread of a 2-core CPU; final {fin} → `{s.get('out', '?')}`")
+            f"{s['seconds'] / 60:.1f} min on 1 thread of a 2-core CPU; last batch: {fin} → `{s.get('out', '?')}`")
 
 
 def build(data_dir: Path, eval_dir: Path, runs: list[Path], weights: Path = SHIPPED, notes: str = "") -> str:
