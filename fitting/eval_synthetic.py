@@ -93,7 +93,8 @@ def truth_metrics(truth: dict, garment: str, body) -> dict:
 
 
 def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resolution: int,
-             variants: tuple[str, ...] = VARIANTS, latent_search: bool = True) -> dict:
+             variants: tuple[str, ...] = VARIANTS, latent_search: bool = True,
+             surface_tracking: bool = True) -> dict:
     import torch
     from tqdm import tqdm
 
@@ -108,15 +109,17 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
     if not (data_dir / "index.json").is_file():
         raise FileNotFoundError(f"{data_dir}: no dataset here (index.json missing); run `dig data make`")
     body = load_body_model("anny")
-    cfg = FitConfig(seed=seed, resolution=resolution, latent_search=latent_search)
+    cfg = FitConfig(seed=seed, resolution=resolution, latent_search=latent_search, surface_tracking=surface_tracking)
     settings = out_dir / "settings.json"
+    wanted = {"latent_search": latent_search, "surface_tracking": surface_tracking}
     if settings.is_file():  # resumed: the items already fitted must have been fitted the same way
-        before = json.loads(settings.read_text()).get("latent_search", True)
-        if before != latent_search:
-            raise ValueError(f"{settings}: this folder was fitted with latent_search={before}; use another --out")
+        before = json.loads(settings.read_text())
+        for key, value in wanted.items():  # a key the folder does not record predates it: not checked
+            if key in before and before[key] != value:
+                raise ValueError(f"{settings}: this folder was fitted with {key}={before[key]}; use another --out")
     else:
         out_dir.mkdir(parents=True, exist_ok=True)
-        _atomic_json(settings, {"latent_search": latent_search})
+        _atomic_json(settings, wanted)
     if iters:
         cfg = replace(cfg, iters=iters)
     camera = Camera(2.0 * resolution, 2.0 * resolution, resolution / 2, resolution / 2, resolution, resolution)
@@ -219,7 +222,7 @@ def _cmd(args) -> int:
         if v not in VARIANTS:
             raise ValueError(f"--variants: unknown fit {v!r}; expected some of {', '.join(VARIANTS)}")
     summary = run_eval(args.n, args.out, args.data, args.iters, args.seed, args.resolution, variants,
-                       latent_search=not args.no_latent_search)
+                       latent_search=not args.no_latent_search, surface_tracking=not args.no_surface_tracking)
     print(table_markdown(summary, args.n))
     return 0
 
@@ -255,4 +258,7 @@ def register(sub) -> None:
                         "fits only the variants an item's results.json lacks")
     p.add_argument("--no-latent-search", action="store_true",
                    help="every fit starts z at the mean code (as `dig fit --no-latent-search`), for the A/B")
+    p.add_argument("--no-surface-tracking", action="store_true",
+                   help="garment vertices stay put between re-extractions (FitConfig.surface_tracking=False), "
+                        "for the A/B")
     p.set_defaults(func=_cmd)

@@ -22,8 +22,8 @@ cached (:class:`dig_models.skinning.DrapeInputs`), so an iteration costs one bod
 one render and its backward, and one SDF pass over the garment vertices. Without the
 tracking the mesh stood still for 10 Adam steps and the loss only moved at re-extractions, in
 jumps: on a deep-squat shorts item the fit ended on a jump up (IoU 0.57 against 0.86 with it).
-Over the 20 items of ``dig eval-synthetic --n 20`` with the GT body (out/eval_s6 vs out/eval_s6_track,
-same weights), mean IoU went 0.883 → 0.887 (upper) and 0.851 → 0.898 (lower), CD 7.85 → 7.76 and
+Over the 20 items of ``dig eval-synthetic --n 20 --variants ours_gt_body [--no-surface-tracking]``
+(session 6, shipped weights), mean IoU went 0.883 → 0.887 (upper) and 0.851 → 0.898 (lower), CD 7.85 → 7.76 and
 9.09 → 6.05 ×1e-4.
 
 Speed (``dig fit`` of ``examples/tshirt_trousers``, 256², body + two garments, 150

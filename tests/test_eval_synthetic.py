@@ -47,3 +47,5 @@ def test_eval_synthetic_fits_and_fills_in_missing_variants(one_item_data, tiny_w
     # a folder fitted with the latent search is not resumed without it (the items would mix)
     with pytest.raises(ValueError, match="latent_search=True"):
         run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48, latent_search=False)
+    with pytest.raises(ValueError, match="surface_tracking=True"):
+        run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48, surface_tracking=False)
