@@ -49,6 +49,11 @@ class SkinningConfig:
         pose_embedding: size of e(θ). (Default: 32)
         pose_width / pose_depth: both Δx_θ MLPs. (Default: 256 / 3)
         pose_freqs: positional-encoding frequencies of the blend-matrix MLP. (Default: 6)
+        encoder_depth: hidden layers of the pose encoder, −1: ``pose_depth``; 0 makes e(θ)
+            linear in the joints' 6D rotations, so Δx_θ is bilinear in M(x) and the rotations,
+            like SMPL's pose-corrective blend shapes. (Default: −1)
+        encoder_joints: indices (into the body's joints, root = 0 excluded) of the joints whose
+            rotations the pose encoder sees; empty: all but the root. (Default: ())
     """
 
     num_body_vertices: int
@@ -60,6 +65,11 @@ class SkinningConfig:
     pose_width: int = 256
     pose_depth: int = 3
     pose_freqs: int = 6
+    encoder_depth: int = -1
+    encoder_joints: tuple[int, ...] = ()
+
+    def __post_init__(self):
+        object.__setattr__(self, "encoder_joints", tuple(int(j) for j in self.encoder_joints))  # JSON gives a list
 
 
 class SkinningWeightField(nn.Module):
@@ -88,7 +98,13 @@ class PoseDisplacement(nn.Module):
         super().__init__()
         self.config = config
         e = config.pose_embedding
-        self.encoder = mlp(6 * config.num_pose_joints, config.pose_width, config.pose_depth, e)
+        depth = config.pose_depth if config.encoder_depth < 0 else config.encoder_depth
+        joints = list(config.encoder_joints)
+        if any(not 1 <= j <= config.num_pose_joints for j in joints):
+            raise ValueError(f"encoder_joints {joints}: indices must lie in 1..{config.num_pose_joints}")
+        self.register_buffer("joint_index", torch.tensor(joints or range(1, config.num_pose_joints + 1),
+                                                         dtype=torch.long), persistent=False)
+        self.encoder = mlp(6 * len(self.joint_index), config.pose_width, depth, e)
         self.blend = mlp(3 + 6 * config.pose_freqs, config.pose_width, config.pose_depth, 3 * e)
         # start from zero displacement: the draping then equals skinning alone
         nn.init.zeros_(self.blend[-1].weight)
@@ -96,7 +112,7 @@ class PoseDisplacement(nn.Module):
 
     def embed(self, pose: torch.Tensor) -> torch.Tensor:
         """(B, J, ·) pose → (B, E) embedding e(θ)."""
-        rot = pose_to_rotmat(pose)[:, 1:]
+        rot = pose_to_rotmat(pose)[:, self.joint_index]
         feat = rotmat_to_6d(rot) - rotmat_to_6d(torch.eye(3, dtype=rot.dtype, device=rot.device))
         return self.encoder(feat.flatten(1))
 

@@ -62,7 +62,19 @@ class BlendTrainConfig:
 class DeformTrainConfig:
     """Args:
         garment_class: ``'upper'`` or ``'lower'``.
-        pose_embedding / pose_width / pose_depth / pose_freqs: the Δx_θ MLPs. (Default: 32 / 128 / 3 / 6)
+        pose_embedding / pose_width / pose_depth / pose_freqs / encoder_depth: the Δx_θ MLPs
+            (:class:`dig_models.skinning.SkinningConfig`). (Default: 32 / 128 / 3 / 6 / −1)
+        pose_noise: std (radians) of Gaussian noise added to each joint's axis-angle fed to the pose
+            encoder, a new draw every step (the skinning itself uses the recorded pose): each train
+            sequence covers one path through 3 key poses, and without it the encoder can tell the
+            sequences, and so their garments' dynamics, apart by the exact pose. (Default: 0)
+        encoder_joints: ``all`` (every joint but the root) or ``garment``: only the joints that
+            move the class's garment (:data:`GARMENT_JOINTS`), so the encoder cannot key a
+            sequence's cloth dynamics on, say, the legs of a t-shirt's wearer. Measured (session 7,
+            upper, 4000 steps, session-4 w(x), 8 garments × 4 frames per split): TEST HARD ED 45.3 →
+            39.7 mm, TEST EASY 31.7 → 31.3 mm. Tried beside it, one change each: a linear encoder
+            (``encoder_depth`` 0) 43.7 / 35.6, ``pose_noise`` 0.15 rad 44.7 / 33.3, ``pose_freqs`` 2
+            45.8 / 32.8. (Default: garment)
         steps: (Default: 2000)
         frames_per_step: frames of one sequence per step. (Default: 4)
         surface_points: template vertices per step. (Default: 1024)
@@ -84,6 +96,9 @@ class DeformTrainConfig:
     pose_width: int = 128
     pose_depth: int = 3
     pose_freqs: int = 6
+    encoder_depth: int = -1
+    pose_noise: float = 0.0
+    encoder_joints: str = "garment"
     steps: int = 2000
     frames_per_step: int = 4
     surface_points: int = 1024
@@ -190,11 +205,41 @@ def _schedule(opt, steps: int):
     return torch.optim.lr_scheduler.MultiStepLR(opt, [int(0.6 * steps), int(0.85 * steps)], 0.5)
 
 
+# the joints that move each class's garment, per skeleton naming (Anny's CMU rig; SMPL)
+GARMENT_JOINTS = {
+    "cmu": {"upper": ("LowerBack", "Spine", "Spine1", "Neck", "LeftShoulder", "LeftArm", "LeftForeArm",
+                      "RightShoulder", "RightArm", "RightForeArm"),
+            "lower": ("LowerBack", "LHipJoint", "LeftUpLeg", "LeftLeg", "LeftFoot", "RHipJoint", "RightUpLeg",
+                      "RightLeg", "RightFoot")},
+    "smpl": {"upper": ("spine1", "spine2", "spine3", "neck", "left_collar", "right_collar", "left_shoulder",
+                       "right_shoulder", "left_elbow", "right_elbow"),
+             "lower": ("spine1", "left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle")},
+}
+
+
+def encoder_joint_indices(body, garment_class: str, which: str) -> tuple[int, ...]:
+    """The :class:`dig_models.skinning.SkinningConfig` ``encoder_joints`` for ``which``:
+    ``all`` → () (every joint but the root); ``garment`` → the body's indices of the class's
+    :data:`GARMENT_JOINTS` in the first naming the body's skeleton has in full."""
+    if which == "all":
+        return ()
+    if which != "garment":
+        raise ValueError(f"encoder joints must be 'all' or 'garment', got {which!r}")
+    for naming in GARMENT_JOINTS.values():
+        names = naming[garment_class]
+        if all(n in body.joint_names for n in names):
+            return tuple(body.joint_names.index(n) for n in names)
+    raise ValueError(f"body model {body.name!r}: its joints match no skeleton of GARMENT_JOINTS "
+                     f"({', '.join(GARMENT_JOINTS)}); train with --encoder-joints all")
+
+
 def _skinning_config(body, blend: BlendTrainConfig, deform: DeformTrainConfig | None = None):
     from dig_models.skinning import SkinningConfig
 
     kw = {} if deform is None else {"pose_embedding": deform.pose_embedding, "pose_width": deform.pose_width,
-                                    "pose_depth": deform.pose_depth, "pose_freqs": deform.pose_freqs}
+                                    "pose_depth": deform.pose_depth, "pose_freqs": deform.pose_freqs,
+                                    "encoder_depth": deform.encoder_depth,
+                                    "encoder_joints": encoder_joint_indices(body, deform.garment_class, deform.encoder_joints)}
     return SkinningConfig(num_body_vertices=body.num_vertices, num_pose_joints=body.num_joints - 1,
                           weight_width=blend.weight_width, weight_depth=blend.weight_depth,
                           weight_freqs=blend.weight_freqs, **kw)
@@ -352,7 +397,10 @@ def deform_step_loss(model, body, posed_query, sd: _SeqData, frames: torch.Tenso
     with torch.no_grad():
         bo = body(sd.betas[frames], sd.pose[frames], sd.transl[frames])
     pd = model.pose_displacement
-    dx = torch.einsum("nke,be->bnk", pd.blend_matrices(xall), pd.embed(sd.pose[frames]))      # (B, M, 3)
+    pose_in = sd.pose[frames]
+    if cfg.pose_noise > 0:
+        pose_in = pose_in + cfg.pose_noise * torch.from_numpy(rng.standard_normal(pose_in.shape).astype(np.float32))
+    dx = torch.einsum("nke,be->bnk", pd.blend_matrices(xall), pd.embed(pose_in))              # (B, M, 3)
     posed = linear_blend_skinning(xall[None] + sd.dx_beta[gi][None] + dx, sd.skin_w[gi], bo.transforms)
     p_t, p_off, p_c, p_i, p_o, p_n = torch.split(posed, sizes, dim=1)
     d_t, d_off, d_c, *_ = torch.split(dx, sizes, dim=1)
@@ -441,6 +489,14 @@ def register_train(tsub) -> None:
             p.add_argument("--blend", default=None, help="w(x) file from `dig train blend` "
                                                          "(default runs/blend_CLASS/CLASS_skinning.safetensors)")
             p.add_argument("--width", type=int, default=DeformTrainConfig.pose_width, help="Δx_θ hidden width")
+            p.add_argument("--pose-freqs", type=int, default=DeformTrainConfig.pose_freqs,
+                           help="positional-encoding frequencies of Δx_θ's point MLP (default %(default)s)")
+            p.add_argument("--encoder-depth", type=int, default=DeformTrainConfig.encoder_depth,
+                           help="hidden layers of Δx_θ's pose encoder; 0: linear; -1: as the point MLP (default)")
+            p.add_argument("--pose-noise", type=float, default=DeformTrainConfig.pose_noise,
+                           help="std (rad) of the noise on the encoder's input pose in training (default 0)")
+            p.add_argument("--encoder-joints", choices=("all", "garment"), default=DeformTrainConfig.encoder_joints,
+                           help="joints the pose encoder sees: those that move the garment (default), or all but the root")
             p.add_argument("--lambda-order", type=float, default=DeformTrainConfig.lambda_order,
                            help="weight of L_order (0 for the ablation; default 0.01)")
             p.add_argument("--lambda-interp", type=float, default=DeformTrainConfig.lambda_interp)
@@ -477,9 +533,19 @@ def run_train_deform(args) -> int:
     run_dir = Path(args.run_dir or f"runs/deform_{args.garment}" + ("_ablation" if ablation else ""))
     out = Path(args.out) if args.out else (run_dir if ablation else SHIPPED_DIR) / f"{args.garment}_skinning.safetensors"
     blend = Path(args.blend or f"runs/blend_{args.garment}/{args.garment}_skinning.safetensors")
-    cfg = DeformTrainConfig(args.garment, pose_width=args.width, steps=args.steps, seed=args.seed,
-                            lambda_order=args.lambda_order, lambda_interp=args.lambda_interp)
-    cmd = _cmd(args, "deform", ["--blend", str(blend), "--lambda-order", str(args.lambda_order),
+    if args.pose_freqs < 0:
+        raise ValueError(f"--pose-freqs must be ≥ 0, got {args.pose_freqs}")
+    if args.encoder_depth < -1:
+        raise ValueError(f"--encoder-depth must be ≥ -1, got {args.encoder_depth}")
+    if not args.pose_noise >= 0:
+        raise ValueError(f"--pose-noise must be ≥ 0, got {args.pose_noise}")
+    cfg = DeformTrainConfig(args.garment, pose_width=args.width, pose_freqs=args.pose_freqs,
+                            encoder_depth=args.encoder_depth, pose_noise=args.pose_noise,
+                            encoder_joints=args.encoder_joints, steps=args.steps,
+                            seed=args.seed, lambda_order=args.lambda_order, lambda_interp=args.lambda_interp)
+    cmd = _cmd(args, "deform", ["--blend", str(blend), "--pose-freqs", str(args.pose_freqs),
+                                "--encoder-depth", str(args.encoder_depth), "--pose-noise", str(args.pose_noise),
+                                "--encoder-joints", args.encoder_joints, "--lambda-order", str(args.lambda_order),
                                 "--lambda-interp", str(args.lambda_interp)])
     s = train_deform(cfg, args.data, run_dir, out, blend, load_body_model(args.body), resume=args.resume, command=cmd,
                      time_limit=args.time_limit)

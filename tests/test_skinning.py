@@ -60,3 +60,52 @@ def test_pose_displacement_gradients_reach_both_mlps(anny_body):
     q = p.clone()
     q[0, 0] += 1.0
     assert torch.allclose(sk.pose_displacement(x, p), sk.pose_displacement(x, q))
+
+
+def test_linear_pose_encoder_makes_the_embedding_affine_in_the_rotation_features(anny_body):
+    """encoder_depth 0: e(θ) = A·feat(θ) + b, so the embedding of the summed features of two
+    poses is e(a) + e(b) − e(0); the default (−1) keeps pose_depth hidden layers."""
+    sk = make(anny_body, encoder_depth=0)
+    enc = sk.pose_displacement.encoder
+    assert len(enc) == 1 and isinstance(enc[0], torch.nn.Linear)
+    assert sum(isinstance(m, torch.nn.Linear) for m in make(anny_body).pose_displacement.encoder) == 3
+    fa, fb = torch.randn(1, 30 * 6), torch.randn(1, 30 * 6)
+    zero = torch.zeros(1, 30 * 6)
+    assert torch.allclose(enc(fa + fb), enc(fa) + enc(fb) - enc(zero), atol=1e-5)
+
+
+def test_garment_joints_encoder_sees_only_its_joints_and_round_trips(anny_body, tmp_path):
+    """An upper-garment Δx_θ with ``encoder_joints`` 'garment' ignores a knee and responds to an
+    elbow; the joint list survives save and load."""
+    from dig_models.garment_model import load_skinning, save_skinning
+    from dig_models.train_skinning import encoder_joint_indices
+
+    names = anny_body.joint_names
+    joints = encoder_joint_indices(anny_body, "upper", "garment")
+    assert {names[j] for j in joints} >= {"LeftArm", "RightForeArm", "Spine"} and names.index("LeftLeg") not in joints
+    assert encoder_joint_indices(anny_body, "upper", "all") == ()
+    sk = make(anny_body, encoder_joints=joints)
+    torch.nn.init.normal_(sk.pose_displacement.blend[-1].weight, std=0.01)
+    x = torch.rand(1, 20, 3) - 0.5
+    p = 0.2 * torch.randn(1, 31, 3)
+    knee, elbow = p.clone(), p.clone()
+    knee[0, names.index("LeftLeg")] += 0.5
+    elbow[0, names.index("LeftForeArm")] += 0.5
+    d = sk.pose_displacement(x, p)
+    assert torch.allclose(d, sk.pose_displacement(x, knee))
+    assert not torch.allclose(d, sk.pose_displacement(x, elbow))
+    save_skinning(tmp_path / "s.safetensors", sk, "upper", half=False)
+    back, meta = load_skinning(tmp_path / "s.safetensors")
+    assert back.config.encoder_joints == joints
+    assert torch.allclose(back.pose_displacement(x, elbow), sk.pose_displacement(x, elbow))
+
+
+def test_garment_joints_of_an_unknown_skeleton_is_an_error():
+    from types import SimpleNamespace
+
+    import pytest
+
+    from dig_models.train_skinning import encoder_joint_indices
+
+    with pytest.raises(ValueError, match="--encoder-joints all"):
+        encoder_joint_indices(SimpleNamespace(name="x", joint_names=["root", "a", "b"]), "lower", "garment")

@@ -158,3 +158,42 @@ def test_deform_rejects_a_weight_field_of_the_other_class(tiny_data, tmp_path, a
         train_deform(DeformTrainConfig("upper", steps=1), tiny_data, tmp_path / "d", tmp_path / "o.safetensors",
                      tmp_path / "lower.safetensors", anny_body, progress=False)
     assert not (tmp_path / "o.safetensors").exists()
+
+
+def test_pose_noise_reaches_the_pose_encoder_only(anny_body):
+    """With Δx_θ zero (its initialisation) the step loss does not depend on the pose noise, so
+    the skinning uses the recorded pose; once Δx_θ is non-zero the noisy encoder input changes
+    it, and the same seed gives the same loss."""
+    from dataclasses import replace
+
+    from scipy.spatial import cKDTree
+
+    from data.mesh_queries import MeshQuery
+    from dig_models.skinning import GarmentSkinning, SkinningConfig
+    from dig_models.train_skinning import DeformTrainConfig, _SeqData, deform_step_loss
+
+    body = anny_body
+    torch.manual_seed(0)
+    model = GarmentSkinning(SkinningConfig(body.num_vertices, body.num_joints - 1, weight_width=16, weight_depth=1,
+                                           pose_width=16, pose_depth=1))
+    with torch.no_grad():
+        rest = body(torch.zeros(1, body.num_betas)).canonical_vertices[0]
+    x, shell = rest[::211][:60] * 1.05, rest[::173][:40] * 1.08
+    near = torch.as_tensor(cKDTree(rest.numpy()).query(torch.cat([x, shell]).numpy())[1])
+    sd = _SeqData(x=x, targets=x[None].repeat(3, 1, 1) + 0.01, betas=torch.zeros(3, body.num_betas),
+                  pose=0.3 * torch.randn(3, body.num_joints, 3), transl=torch.zeros(3, 3),
+                  skin_w=body.skinning_weights[near], dx_beta=torch.zeros(100, 3), shell=shell,
+                  shell_closest=torch.as_tensor(cKDTree(x.numpy()).query(shell.numpy())[1]), n_surface=20,
+                  pairs=torch.tensor([[0, 1], [2, 3], [4, 5]]))
+    query = MeshQuery(rest.numpy(), body.faces.numpy())
+    cfg = DeformTrainConfig("upper", surface_points=32, off_points=8, interp_points=8, order_pairs=2)
+    noisy = replace(cfg, pose_noise=0.2)
+    frames = torch.tensor([0, 2])
+
+    def loss(c, seed=1):
+        return float(deform_step_loss(model, body, query, sd, frames, c, np.random.default_rng(seed))["loss"])
+
+    assert loss(cfg) == loss(noisy)
+    torch.nn.init.normal_(model.pose_displacement.blend[-1].weight, std=0.01)
+    assert loss(cfg) != loss(noisy)
+    assert loss(noisy) == loss(noisy)
