@@ -40,6 +40,15 @@ def weights_dir(path: str | Path | None = None) -> Path:
     return Path(env) if env else SHIPPED_DIR
 
 
+def weights_fingerprint(path: str | Path | None = None) -> dict[str, str]:
+    """{file name: first 12 hex digits of its SHA-256} of the garment weights in
+    :func:`weights_dir` (``path``): what a folder of fits records to tell weights apart."""
+    import hashlib
+
+    folder = weights_dir(path)
+    return {f.name: hashlib.sha256(f.read_bytes()).hexdigest()[:12] for f in sorted(folder.glob("*.safetensors"))}
+
+
 def _save(path: Path, tensors: dict[str, torch.Tensor], meta: dict, half: bool) -> None:
     from safetensors.torch import save_file
 

@@ -111,12 +111,16 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
     body = load_body_model("anny")
     cfg = FitConfig(seed=seed, resolution=resolution, latent_search=latent_search, surface_tracking=surface_tracking)
     settings = out_dir / "settings.json"
-    wanted = {"latent_search": latent_search, "surface_tracking": surface_tracking}
+    from dig_models.garment_model import weights_fingerprint
+
+    # the weights too: resuming a folder after the shipped weights changed would mix two models
+    wanted = {"latent_search": latent_search, "surface_tracking": surface_tracking, "weights": weights_fingerprint()}
     if settings.is_file():  # resumed: the items already fitted must have been fitted the same way
         before = json.loads(settings.read_text())
         for key, value in wanted.items():  # a key the folder does not record predates it: not checked
             if key in before and before[key] != value:
-                raise ValueError(f"{settings}: this folder was fitted with {key}={before[key]}; use another --out")
+                raise ValueError(f"{settings}: this folder was fitted with {key}={before[key]}, this run has "
+                                 f"{value}; use another --out")
     else:
         out_dir.mkdir(parents=True, exist_ok=True)
         _atomic_json(settings, wanted)

@@ -49,3 +49,13 @@ def test_eval_synthetic_fits_and_fills_in_missing_variants(one_item_data, tiny_w
         run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48, latent_search=False)
     with pytest.raises(ValueError, match="surface_tracking=True"):
         run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48, surface_tracking=False)
+    # nor with other weights: the folder records their fingerprint
+    import shutil
+
+    other = tmp_path / "other_weights"
+    shutil.copytree(tiny_weights, other)
+    f = sorted(other.glob("*_skinning.safetensors"))[0]
+    f.write_bytes(f.read_bytes() + b" ")
+    monkeypatch.setenv("DIG_WEIGHTS_DIR", str(other))
+    with pytest.raises(ValueError, match="weights="):
+        run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48, variants=("ours_gt_body",))
