@@ -91,7 +91,11 @@ class PoseDisplacement(nn.Module):
     """Δx_θ(x) = M(x) e(θ) in the canonical space.
 
     ``pose`` is (B, J, 3|6) or (B, J, 3, 3) relative to the canonical pose; the root
-    (global orientation) is dropped, so Δx_θ depends on the articulation only.
+    (global orientation) is dropped, so Δx_θ depends on the articulation only, and with
+    ``encoder_joints`` only on the joints listed (those that move the garment class: the train
+    set's sequences each follow one path through 3 key poses, and an encoder that sees every
+    joint can tell them apart by, say, the legs under a t-shirt, and learn each sequence's cloth
+    dynamics instead of the pose's).
     """
 
     def __init__(self, config: SkinningConfig):
