@@ -1,9 +1,9 @@
 """Collision post-processing of draped garments: push points inside the body out of it.
 
 The learned pose displacement Δx_θ is one field per garment class, so on a garment or a
-pose it has not seen it can move cloth into the body (TEST HARD, 8 garments per class: upper IR
-8.0 % with the learned draping alone, 0.9 % after this step; lower 3.8 → 0.7 %; see
-MODEL_CARD.md). Draping methods commonly finish with a collision step; this is ours, applied
+pose it has not seen it can move cloth into the body (TEST HARD, 8 garments per class, session-7
+models: upper IR 10.1 % with the learned draping alone, 0.95 % after this step; lower 7.0 →
+0.7 %; see MODEL_CARD.md). Draping methods commonly finish with a collision step; this is ours, applied
 after M_G (it is not part of the paper's Eq. 6):
 
     x' = x + max(0, m − d(x)) n(x)
