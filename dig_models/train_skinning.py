@@ -74,7 +74,8 @@ class DeformTrainConfig:
             upper, 4000 steps, session-4 w(x), 8 garments × 4 frames per split): TEST HARD ED 45.3 →
             39.7 mm, TEST EASY 31.7 → 31.3 mm. Tried beside it, one change each: a linear encoder
             (``encoder_depth`` 0) 43.7 / 35.6, ``pose_noise`` 0.15 rad 44.7 / 33.3, ``pose_freqs`` 2
-            45.8 / 32.8. (Default: garment)
+            45.8 / 32.8; with the garment joints, a linear encoder 41.2 and pose noise 0.15 / 0.3 rad
+            42.7 / 43.1 on TEST HARD (worse than the garment joints alone). (Default: garment)
         steps: (Default: 2000)
         frames_per_step: frames of one sequence per step. (Default: 4)
         surface_points: template vertices per step. (Default: 1024)
