@@ -344,12 +344,14 @@ def prepare_sequence(seq: dict, model, body, canonical_query, cfg: DeformTrainCo
 
 def _prepared_sequences(run_dir: Path, seqs: list[dict], model, body, canonical_query, cfg: DeformTrainConfig,
                         blend_path, progress: bool) -> list[_SeqData]:
-    """:func:`prepare_sequence` of every sequence, cached in ``run_dir/prepared.pt``.
+    """:func:`prepare_sequence` of every sequence, cached per sequence in ``run_dir/prepared.pt``.
 
     The w(x) pass over each sequence's template and shell points is the slow part of a deform
-    run's start (7–12 min for 48 garments on this machine's CPU); a resumed run loads it instead. The cache is
-    used only when the blend file, the sequences' files and the settings that shape it are
-    unchanged; otherwise it is recomputed and replaced (written atomically)."""
+    run's start (7–12 min for 48 garments on this machine's CPU); a resumed run loads it instead.
+    A sequence's entry is reused when the blend file, the settings that shape it and the
+    sequence's files are unchanged, so a run on a grown dataset prepares only the new sequences
+    (copy an earlier run's ``prepared.pt`` into the new run folder). The cache is rewritten
+    atomically whenever something was recomputed."""
     import hashlib
 
     import torch
@@ -359,22 +361,33 @@ def _prepared_sequences(run_dir: Path, seqs: list[dict], model, body, canonical_
         st = path.stat()
         return [path.name, st.st_size, st.st_mtime_ns]
 
-    key = {"format": 1, "blend": hashlib.sha256(Path(blend_path).read_bytes()).hexdigest(),
-           "sequences": [[s["id"], *(stamp(Path(s["path"]) / f) for f in ("frames.npz", "skin_targets.npz"))]
-                         for s in seqs],
+    key = {"format": 2, "blend": hashlib.sha256(Path(blend_path).read_bytes()).hexdigest(),
            "order_min_gap": cfg.order_min_gap, "seed": cfg.seed, "body": body.name}
+    stamps = {s["id"]: [s["id"], *(stamp(Path(s["path"]) / f) for f in ("frames.npz", "skin_targets.npz"))]
+              for s in seqs}
     path = run_dir / "prepared.pt"
+    known: dict = {}
     if path.is_file():
         try:
             cached = torch.load(path, map_location="cpu", weights_only=False)
         except Exception:  # a truncated cache is recomputed, not fatal
             cached = None
-        if cached is not None and cached.get("key") == key:
-            return [_SeqData(**d) for d in cached["data"]]
-    data = [prepare_sequence(s, model, body, canonical_query, cfg)
-            for s in tqdm(seqs, desc="prepare", unit="seq", disable=not progress, leave=False)]
-    atomic_torch_save({"key": key, "data": [vars(d) for d in data]}, path)
-    return data
+        if isinstance(cached, dict) and isinstance(cached.get("key"), dict):
+            ck = dict(cached["key"])
+            if ck.get("format") == 1:  # one list for all sequences (sessions ≤ 7)
+                known = {st[0]: (st, d) for st, d in zip(ck.pop("sequences", []), cached["data"])}
+                ck["format"] = 2
+            elif ck.get("format") == 2:
+                known = cached["entries"]
+            if ck != key:
+                known = {}
+    todo = [s for s in seqs if s["id"] not in known or known[s["id"]][0] != stamps[s["id"]]]
+    fresh = {s["id"]: (stamps[s["id"]], vars(prepare_sequence(s, model, body, canonical_query, cfg)))
+             for s in tqdm(todo, desc="prepare", unit="seq", disable=not progress, leave=False)}
+    entries = {s["id"]: fresh.get(s["id"]) or known[s["id"]] for s in seqs}
+    if todo or set(known) != set(entries):
+        atomic_torch_save({"key": key, "entries": entries}, path)
+    return [_SeqData(**entries[s["id"]][1]) for s in seqs]
 
 
 def deform_step_loss(model, body, posed_query, sd: _SeqData, frames: torch.Tensor, cfg: DeformTrainConfig,

@@ -94,7 +94,7 @@ def _train_error(data, weights_file, body) -> float:
     return float(1000 * (posed - fr["garment_vertices"]).norm(dim=-1).mean())
 
 
-def test_blend_then_deform_learn_resume_and_load(tiny_data, tmp_path, anny_body):
+def test_blend_then_deform_learn_resume_and_load(tiny_data, tmp_path, anny_body, monkeypatch):
     from dig_models.garment_model import load_garment_model, save_sdf
     from dig_models.sdf import GarmentSDF, GarmentSDFConfig
     from dig_models.train_skinning import BlendTrainConfig, DeformTrainConfig, train_blend, train_deform
@@ -132,6 +132,29 @@ def test_blend_then_deform_learn_resume_and_load(tiny_data, tmp_path, anny_body)
     b = torch.load(tmp_path / "d2" / "checkpoint.pt", weights_only=False)["modules"]["pose_displacement"]
     for k in a:
         assert torch.allclose(a[k], b[k], atol=1e-6), k
+
+    # the cache is per sequence: a new run folder holding a copy reuses the unchanged sequences
+    # and prepares a sequence again only when its files changed
+    import os
+    import shutil
+
+    import dig_models.train_skinning as ts
+    calls, real = [], ts.prepare_sequence
+    monkeypatch.setattr(ts, "prepare_sequence", lambda seq, *a, **k: calls.append(seq["id"]) or real(seq, *a, **k))
+    (tmp_path / "d3").mkdir()
+    shutil.copy(cache, tmp_path / "d3" / "prepared.pt")
+    train_deform(dcfg, tiny_data, tmp_path / "d3", tmp_path / "d3" / "x.safetensors", blend_file, body,
+                 progress=False, stop_at=1)
+    assert calls == []
+    frames = next(tiny_data.glob("train_upper_*")) / "frames.npz"
+    st = frames.stat()
+    os.utime(frames, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    try:
+        train_deform(dcfg, tiny_data, tmp_path / "d3", tmp_path / "d3" / "x.safetensors", blend_file, body,
+                     progress=False, stop_at=1)
+    finally:
+        os.utime(frames, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert calls == [frames.parent.name]
 
     save_sdf(tmp_path / "w" / "upper_sdf.safetensors", GarmentSDF(GarmentSDFConfig(width=16)), torch.zeros(1, 12),
              "upper", ["g"])
