@@ -54,6 +54,8 @@ class SkinningConfig:
             like SMPL's pose-corrective blend shapes. (Default: −1)
         encoder_joints: indices (into the body's joints, root = 0 excluded) of the joints whose
             rotations the pose encoder sees; empty: all but the root. (Default: ())
+        pose_members: Δx_θ networks averaged (:class:`PoseDisplacementEnsemble`); 1: the
+            paper's single network. (Default: 1)
     """
 
     num_body_vertices: int
@@ -67,9 +69,12 @@ class SkinningConfig:
     pose_freqs: int = 6
     encoder_depth: int = -1
     encoder_joints: tuple[int, ...] = ()
+    pose_members: int = 1
 
     def __post_init__(self):
         object.__setattr__(self, "encoder_joints", tuple(int(j) for j in self.encoder_joints))  # JSON gives a list
+        if self.pose_members < 1:
+            raise ValueError(f"pose_members must be ≥ 1, got {self.pose_members}")
 
 
 class SkinningWeightField(nn.Module):
@@ -130,6 +135,39 @@ class PoseDisplacement(nn.Module):
         return torch.einsum("bnke,be->bnk", self.blend_matrices(x).expand(pose.shape[0], -1, -1, -1), self.embed(pose))
 
 
+class PoseDisplacementEnsemble(nn.Module):
+    """Δx_θ(x) = (1/K) Σ_k M_k(x) e_k(θ): the mean of K :class:`PoseDisplacement` networks
+    trained alike (on different data or seeds).
+
+    It exposes the single network's interface: ``blend_matrices`` concatenates the members'
+    M_k(x) along the embedding axis and ``embed`` their e_k(θ)/K, so M(x) e(θ) is the mean,
+    and draping, caching and fitting use it unchanged. Why: on unseen garments and motions (TEST
+    HARD, session 8) the mean of two networks draped with ED 38.8 / 26.3 mm (upper / lower)
+    where each alone gave 40.0 and 40.2 / 27.0 and 27.9 mm: their errors are partly
+    independent. It costs K times the Δx_θ MLP passes.
+    """
+
+    def __init__(self, config: SkinningConfig):
+        super().__init__()
+        self.config = config
+        self.members = nn.ModuleList(PoseDisplacement(config) for _ in range(config.pose_members))
+
+    def embed(self, pose: torch.Tensor) -> torch.Tensor:
+        """(B, J, ·) pose → (B, K·E): the members' embeddings, each divided by K."""
+        return torch.cat([m.embed(pose) for m in self.members], dim=-1) / len(self.members)
+
+    def blend_matrices(self, x: torch.Tensor) -> torch.Tensor:
+        """(..., 3) canonical points → (..., 3, K·E)."""
+        return torch.cat([m.blend_matrices(x) for m in self.members], dim=-1)
+
+    forward = PoseDisplacement.forward
+
+
+def pose_displacement_module(config: SkinningConfig) -> nn.Module:
+    """Δx_θ for ``config``: one network, or the mean of ``pose_members`` of them."""
+    return PoseDisplacement(config) if config.pose_members == 1 else PoseDisplacementEnsemble(config)
+
+
 @dataclass
 class DrapeInputs:
     """Per-point quantities that depend on canonical points only: cache them between
@@ -168,7 +206,7 @@ class GarmentSkinning(nn.Module):
         super().__init__()
         self.config = config
         self.weight_field = SkinningWeightField(config)
-        self.pose_displacement = PoseDisplacement(config) if with_pose_displacement else None
+        self.pose_displacement = pose_displacement_module(config) if with_pose_displacement else None
 
     def prepare(self, body: BodyModel, points: torch.Tensor, top_k: int = 32) -> DrapeInputs:
         """Evaluate the point MLPs at (N, 3) canonical points (no gradient w.r.t. them)."""

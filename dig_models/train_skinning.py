@@ -45,6 +45,8 @@ class BlendTrainConfig:
             13,718-wide output layer dominates the file size: 128 → 3.5 MB in fp16)
         steps: (Default: 2000); batch_points: points per step. (Default: 1024)
         lr: Adam. (Default: 1e-3); seed: (Default: 0); checkpoint_seconds: (Default: 120)
+        max_garments: train on the first N garments of the class, by id; 0: all. A grown dataset
+            keeps its old garments first, so N reproduces a run made before it grew. (Default: 0)
     """
 
     garment_class: str
@@ -56,6 +58,7 @@ class BlendTrainConfig:
     lr: float = 1e-3
     seed: int = 0
     checkpoint_seconds: float = 120.0
+    max_garments: int = 0
 
 
 @dataclass(frozen=True)
@@ -89,7 +92,7 @@ class DeformTrainConfig:
             and ED 80 → 76 mm from 1 to 10)
         epsilon_sdf: ε_SDF of L_interp, metres. (Default: 0.003)
         order_min_gap: pairs whose canonical body SDFs differ by more than this (m). (Default: 0.004)
-        lr: Adam. (Default: 1e-3); seed; checkpoint_seconds.
+        lr: Adam. (Default: 1e-3); seed; checkpoint_seconds; max_garments: as :class:`BlendTrainConfig`.
     """
 
     garment_class: str
@@ -114,11 +117,18 @@ class DeformTrainConfig:
     lr: float = 1e-3
     seed: int = 0
     checkpoint_seconds: float = 120.0
+    max_garments: int = 0
 
 
 def _check_class(c: str) -> None:
     if c not in ("upper", "lower"):
         raise ValueError(f"--garment must be 'upper' or 'lower', got {c!r}")
+
+
+def _first_garments(seqs: list[dict], n: int) -> list[dict]:
+    if n < 0:
+        raise ValueError(f"--max-garments must be ≥ 0, got {n}")
+    return seqs[:n] if n else seqs
 
 
 def load_skin_targets(seq: dict) -> dict[str, np.ndarray]:
@@ -256,7 +266,8 @@ def train_blend(cfg: BlendTrainConfig, data_dir, run_dir, out, body, resume: boo
     from dig_models.skinning import GarmentSkinning
 
     _check_class(cfg.garment_class)
-    seqs = train_sequences(data_dir, cfg.garment_class, need=("skin_targets.npz", "preprocess.json"))
+    seqs = _first_garments(train_sequences(data_dir, cfg.garment_class, need=("skin_targets.npz", "preprocess.json")),
+                           cfg.max_garments)
     ids = [s["id"] for s in seqs]
     tg = [load_skin_targets(s) for s in seqs]
     pts = torch.from_numpy(np.concatenate([t["points"] for t in tg]))
@@ -449,7 +460,8 @@ def train_deform(cfg: DeformTrainConfig, data_dir, run_dir, out, blend_path, bod
         raise ValueError(f"{blend_path}: a {blend_meta.get('garment_class')!r} weight field, not {cfg.garment_class!r}")
     bc = blend.config
     bcfg = BlendTrainConfig(cfg.garment_class, bc.weight_width, bc.weight_depth, bc.weight_freqs)
-    seqs = train_sequences(data_dir, cfg.garment_class, need=("skin_targets.npz", "preprocess.json"))
+    seqs = _first_garments(train_sequences(data_dir, cfg.garment_class, need=("skin_targets.npz", "preprocess.json")),
+                           cfg.max_garments)
     ids = [s["id"] for s in seqs]
     torch.manual_seed(cfg.seed)
     model = GarmentSkinning(_skinning_config(body, bcfg, cfg), with_pose_displacement=True)
@@ -481,7 +493,7 @@ def train_deform(cfg: DeformTrainConfig, data_dir, run_dir, out, blend_path, bod
 
 # ---------------------------------------------------------------------- CLI
 def register_train(tsub) -> None:
-    """``dig train blend`` and ``dig train deform``."""
+    """``dig train blend``, ``dig train deform`` and ``dig train ensemble``."""
     for name, helptext in (("blend", "skinning weight field w(x) of one class (KL to w̄, paper Eq. 9)"),
                            ("deform", "pose displacement Δx_θ of one class (L_deform + L_interp + L_order)")):
         p = tsub.add_parser(name, help=helptext)
@@ -496,6 +508,8 @@ def register_train(tsub) -> None:
         p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
         p.add_argument("--time-limit", type=float, default=None,
                        help="stop after this many seconds (checkpoint + weights written; --resume continues)")
+        p.add_argument("--max-garments", type=int, default=0,
+                       help="train on the first N garments of the class, by id (default 0: all)")
         if name == "blend":
             p.add_argument("--width", type=int, default=BlendTrainConfig.weight_width, help="w(x) hidden width")
             p.set_defaults(func=run_train_blend)
@@ -515,11 +529,72 @@ def register_train(tsub) -> None:
                            help="weight of L_order (0 for the ablation; default 0.01)")
             p.add_argument("--lambda-interp", type=float, default=DeformTrainConfig.lambda_interp)
             p.set_defaults(func=run_train_deform)
+    add_ensemble_command(tsub)
+
+
+def build_ensemble(garment_class: str, members: list, out) -> dict:
+    """Write the skinning file whose Δx_θ is the mean of the ``members``' (files from ``dig train
+    deform`` sharing one w(x) and one Δx_θ architecture); returns the run summary."""
+    import dataclasses
+
+    import torch
+    from dig_models.garment_model import load_skinning, save_skinning
+    from dig_models.skinning import GarmentSkinning
+
+    _check_class(garment_class)
+    if len(members) < 2:
+        raise ValueError(f"an ensemble needs at least 2 members, got {len(members)}")
+    loaded = [(Path(m), *load_skinning(m)) for m in members]
+    first_path, first, _ = loaded[0]
+    base = dataclasses.replace(first.config, pose_members=1)
+    for path, model, meta in loaded:
+        if meta.get("garment_class") != garment_class:
+            raise ValueError(f"{path}: a {meta.get('garment_class')!r} model, not {garment_class!r}")
+        if model.pose_displacement is None or model.config.pose_members != 1:
+            raise ValueError(f"{path}: not a single Δx_θ from `dig train deform`")
+        if model.config != base:
+            raise ValueError(f"{path}: its skinning config differs from {first_path}'s; members share one architecture")
+        for k, v in model.weight_field.state_dict().items():
+            if not torch.equal(v, first.weight_field.state_dict()[k]):
+                raise ValueError(f"{path}: its w(x) differs from {first_path}'s; members share one `dig train blend` file")
+    ens = GarmentSkinning(dataclasses.replace(base, pose_members=len(loaded)), with_pose_displacement=True)
+    ens.weight_field.load_state_dict(first.weight_field.state_dict())
+    for member, (_, model, _) in zip(ens.pose_displacement.members, loaded):
+        member.load_state_dict(model.pose_displacement.state_dict())
+    training = {**{k: v for k, v in loaded[0][2].get("training", {}).items() if k != "deform"},
+                "ensemble": [meta.get("training", {}).get("deform", {}) for _, _, meta in loaded]}
+    save_skinning(out, ens, garment_class, extra={"training": training})
+    return {"stage": "ensemble", "garment_class": garment_class, "members": [str(p) for p, _, _ in loaded],
+            "garments": [m.get("training", {}).get("deform", {}).get("garments") for _, _, m in loaded], "out": str(out)}
+
+
+def add_ensemble_command(tsub) -> None:
+    """``dig train ensemble``: average trained Δx_θ networks into one skinning file."""
+    p = tsub.add_parser("ensemble", help="one skinning file whose Δx_θ is the mean of several `dig train deform` files")
+    p.add_argument("--garment", required=True, choices=("upper", "lower"))
+    p.add_argument("--members", nargs="+", required=True, help="skinning files of `dig train deform` (one w(x))")
+    p.add_argument("--out", required=True, help="weights file to write")
+    p.add_argument("--run-dir", default=None, help="where summary.json goes (default: the --out folder)")
+    p.set_defaults(func=run_train_ensemble)
+
+
+def run_train_ensemble(args) -> int:
+    s = build_ensemble(args.garment, args.members, args.out)
+    s["command"] = " ".join(["dig", "train", "ensemble", "--garment", args.garment, "--members", *args.members,
+                             "--out", args.out])
+    run_dir = Path(args.run_dir) if args.run_dir else Path(args.out).parent
+    run_dir.mkdir(parents=True, exist_ok=True)
+    tmp = run_dir / "summary.json.tmp"
+    tmp.write_text(json.dumps(s, indent=1))
+    tmp.replace(run_dir / "summary.json")
+    print(f"{args.out}: Δx_θ = mean of {len(args.members)} {args.garment} networks")
+    return 0
 
 
 def _cmd(args, name: str, extra: list[str]) -> str:
     return " ".join(["dig", "train", name, "--garment", args.garment, "--steps", str(args.steps), "--seed",
-                     str(args.seed), "--width", str(args.width), "--data", str(args.data), *extra])
+                     str(args.seed), "--width", str(args.width), "--data", str(args.data),
+                     *(["--max-garments", str(args.max_garments)] if args.max_garments else []), *extra])
 
 
 def run_train_blend(args) -> int:
@@ -529,7 +604,8 @@ def run_train_blend(args) -> int:
     torch.set_num_threads(max(1, args.threads))
     run_dir = Path(args.run_dir or f"runs/blend_{args.garment}")
     out = Path(args.out) if args.out else run_dir / f"{args.garment}_skinning.safetensors"
-    cfg = BlendTrainConfig(args.garment, weight_width=args.width, steps=args.steps, seed=args.seed)
+    cfg = BlendTrainConfig(args.garment, weight_width=args.width, steps=args.steps, seed=args.seed,
+                           max_garments=args.max_garments)
     s = train_blend(cfg, args.data, run_dir, out, load_body_model(args.body), resume=args.resume,
                     command=_cmd(args, "blend", []), time_limit=args.time_limit)
     print(f"{out}: w(x) of {s['garments']} {args.garment} garments ({s['points']} target points), {s['steps']} steps "
@@ -556,7 +632,8 @@ def run_train_deform(args) -> int:
     cfg = DeformTrainConfig(args.garment, pose_width=args.width, pose_freqs=args.pose_freqs,
                             encoder_depth=args.encoder_depth, pose_noise=args.pose_noise,
                             encoder_joints=args.encoder_joints, steps=args.steps,
-                            seed=args.seed, lambda_order=args.lambda_order, lambda_interp=args.lambda_interp)
+                            seed=args.seed, lambda_order=args.lambda_order, lambda_interp=args.lambda_interp,
+                            max_garments=args.max_garments)
     cmd = _cmd(args, "deform", ["--blend", str(blend), "--pose-freqs", str(args.pose_freqs),
                                 "--encoder-depth", str(args.encoder_depth), "--pose-noise", str(args.pose_noise),
                                 "--encoder-joints", args.encoder_joints, "--lambda-order", str(args.lambda_order),

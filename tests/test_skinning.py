@@ -109,3 +109,43 @@ def test_garment_joints_of_an_unknown_skeleton_is_an_error():
 
     with pytest.raises(ValueError, match="--encoder-joints all"):
         encoder_joint_indices(SimpleNamespace(name="x", joint_names=["root", "a", "b"]), "lower", "garment")
+
+
+def test_ensemble_drapes_with_the_mean_displacement_and_round_trips(anny_body, tmp_path):
+    """`dig train ensemble` of two Δx_θ files: M_G of the result is the mean of the members'
+    drapes (they share w(x)), it survives save and load, and members with another w(x) are refused."""
+    import pytest
+
+    from dig_models.garment_model import load_skinning, save_skinning
+    from dig_models.train_skinning import build_ensemble
+
+    a, b = make(anny_body), make(anny_body)
+    torch.manual_seed(1)
+    for m in (a, b):
+        torch.nn.init.normal_(m.pose_displacement.blend[-1].weight, std=0.01)
+    for p in b.pose_displacement.encoder.parameters():  # a different second network
+        torch.nn.init.normal_(p, std=0.3)
+    for name, m in (("a", a), ("b", b)):
+        save_skinning(tmp_path / f"{name}.safetensors", m, "upper")  # fp16, as `dig train deform` writes
+    build_ensemble("upper", [tmp_path / "a.safetensors", tmp_path / "b.safetensors"], tmp_path / "e.safetensors")
+    a, b = (load_skinning(tmp_path / f"{name}.safetensors")[0] for name in "ab")
+    ens, meta = load_skinning(tmp_path / "e.safetensors")
+    assert ens.config.pose_members == 2 and len(ens.pose_displacement.members) == 2
+
+    x = torch.rand(50, 3) * 0.4 - 0.2
+    betas = 0.5 * torch.randn(2, anny_body.num_betas)
+    pose = 0.3 * torch.randn(2, anny_body.num_joints, 3)
+    with torch.no_grad():
+        out = anny_body(betas, pose)
+        drapes = [m(anny_body, m.prepare(anny_body, x), betas, pose, body_out=out) for m in (a, b, ens)]
+    assert not torch.allclose(drapes[0], drapes[1], atol=1e-4)
+    assert torch.allclose(drapes[2], 0.5 * (drapes[0] + drapes[1]), atol=1e-5)
+
+    c = make(anny_body)
+    torch.nn.init.normal_(c.weight_field.net[-1].weight, std=0.1)
+    save_skinning(tmp_path / "c.safetensors", c, "upper")
+    with pytest.raises(ValueError, match="w\\(x\\) differs"):
+        build_ensemble("upper", [tmp_path / "a.safetensors", tmp_path / "c.safetensors"], tmp_path / "f.safetensors")
+    with pytest.raises(ValueError, match="at least 2"):
+        build_ensemble("upper", [tmp_path / "a.safetensors"], tmp_path / "f.safetensors")
+    assert not (tmp_path / "f.safetensors").exists()

@@ -220,3 +220,19 @@ def test_pose_noise_reaches_the_pose_encoder_only(anny_body):
     torch.nn.init.normal_(model.pose_displacement.blend[-1].weight, std=0.01)
     assert loss(cfg) != loss(noisy)
     assert loss(noisy) == loss(noisy)
+
+
+def test_max_garments_trains_on_the_first_garments_by_id(tiny_data, tmp_path, anny_body):
+    """A grown dataset keeps its old garments first: --max-garments N reproduces a run made on
+    the first N."""
+    from dig_models.train_skinning import BlendTrainConfig, train_blend
+
+    cfg = BlendTrainConfig("upper", weight_width=16, weight_depth=1, steps=2, batch_points=64, max_garments=1,
+                           checkpoint_seconds=1e9)
+    s = train_blend(cfg, tiny_data, tmp_path / "b", tmp_path / "b" / "w.safetensors", anny_body, progress=False)
+    first = sorted(p.name for p in tiny_data.glob("train_upper_*"))[0]
+    assert s["garments"] == 1
+    assert torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["garment_ids"] == [first]
+    with pytest.raises(ValueError, match="max-garments"):
+        train_blend(BlendTrainConfig("upper", max_garments=-1), tiny_data, tmp_path / "c", tmp_path / "c" / "w", anny_body,
+                    progress=False)
