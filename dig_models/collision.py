@@ -1,8 +1,8 @@
 """Collision post-processing of draped garments: push points inside the body out of it.
 
 The learned pose displacement Δx_θ is one field per garment class, so on a garment or a
-pose it has not seen it can move cloth into the body (TEST HARD, 8 garments per class, session-7
-models: upper IR 10.1 % with the learned draping alone, 0.95 % after this step; lower 7.0 →
+pose it has not seen it can move cloth into the body (TEST HARD, 8 garments per class, session-8
+models: upper IR 8.3 % with the learned draping alone, 0.95 % after this step; lower 5.3 →
 0.7 %; see MODEL_CARD.md). Draping methods commonly finish with a collision step; this is ours, applied
 after M_G (it is not part of the paper's Eq. 6):
 

@@ -42,6 +42,9 @@ def run_line(run_dir: Path) -> str | None:
     if not p.is_file():
         return None
     s = json.loads(p.read_text())
+    if s.get("stage") == "ensemble":
+        return (f"- `{s.get('command', '?')}` — Δx_θ is the mean of the {len(s['members'])} members' networks "
+                f"(trained on {' and '.join(str(g) for g in s.get('garments', []))} garments; same w(x)) → `{s.get('out', '?')}`")
     extra = [f"{s.get('garments')} garments"]
     if "train_frames" in s:
         extra.append(f"{s['train_frames']} train frames")
