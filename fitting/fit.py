@@ -31,17 +31,18 @@ iterations, this project's 2-core CPU machine while other jobs ran on it; second
 ±25 % with that load, and IoUs by ±0.05 between runs because drjit's scatter-add order is not
 deterministic):
 
-| | before | after (loaded) | session 3, idle | session 4, idle | session 5, idle | session 6, idle | session 7, idle |
-|---|---|---|---|---|---|---|---|
-| total | 370 s | 61–77 s | 53.2 s | 45.9 s | 47.6 s | 46.6 s | 50.4 s |
-| global / body / garments stages | 16 / 29 / 314 | 6–7 / 6–13 / 42–46 | 4.4 / 7.1 / 35.7 | 3.5 / 6.4 / 32.1 | 3.7 / 6.5 / 33.3 | 3.4 / 6.2 / 32.6 | 4.1 / 6.7 / 34.6 |
-| marching cubes / skinning MLPs / SDF | 61 / 38 / 33 | 9–10 / 11–15 / 0.6–0.8 | 8.2 / 8.9 / 0.6 | 6.2 / 7.8 / 0.4 | 8.9 / 6.5 / 0.4 | 8.1 / 6.2 / 2.4 | 9.3 / 7.4 / 2.6 |
-| render / backward / collision step | 32 / 154 / – | 10–14 / 23–30 / – | 7.2 / 18.5 / 0.9 | 6.7 / 16.8 / 0.9 | 6.8 / 15.6 / 0.9 | 6.6 / 15.2 / 0.8 | 7.1 / 16.5 / 0.9 |
+| | before | after (loaded) | session 3, idle | session 4, idle | session 5, idle | session 6, idle | session 7, idle | session 8, idle |
+|---|---|---|---|---|---|---|---|---|
+| total | 370 s | 61–77 s | 53.2 s | 45.9 s | 47.6 s | 46.6 s | 50.4 s | 60.3 s |
+| global / body / garments stages | 16 / 29 / 314 | 6–7 / 6–13 / 42–46 | 4.4 / 7.1 / 35.7 | 3.5 / 6.4 / 32.1 | 3.7 / 6.5 / 33.3 | 3.4 / 6.2 / 32.6 | 4.1 / 6.7 / 34.6 | 4.5 / 8.2 / 41.3 |
+| marching cubes / skinning MLPs / SDF | 61 / 38 / 33 | 9–10 / 11–15 / 0.6–0.8 | 8.2 / 8.9 / 0.6 | 6.2 / 7.8 / 0.4 | 8.9 / 6.5 / 0.4 | 8.1 / 6.2 / 2.4 | 9.3 / 7.4 / 2.6 | 11.0 / 8.0 / 3.0 |
+| render / backward / collision step | 32 / 154 / – | 10–14 / 23–30 / – | 7.2 / 18.5 / 0.9 | 6.7 / 16.8 / 0.9 | 6.8 / 15.6 / 0.9 | 6.6 / 15.2 / 0.8 | 7.1 / 16.5 / 0.9 | 8.4 / 18.8 / 1.0 |
 
-(The last five columns are ``benchmarks/fit.py --repeats 3``, median, on the example remade in
+(The last six columns are ``benchmarks/fit.py --repeats 3``, median, on the example remade in
 session 3 with nothing else running; the closest-vertex baseline took 60.3 s, 45.0 s, 46.6 s,
-46.2 s and 54.0 s in the same runs; session 7 changed only the weights, and both
-methods got slower, so the difference is the machine's, not the fit's. The ghost-free session-4 SDFs give smaller shells, the likely reason for the
+46.2 s, 54.0 s and 64.6 s in the same runs; sessions 7 and 8 changed only the weights, and both
+methods got slower, so the difference is the machine's, not the fit's. Session 8's Δx_θ is a
+mean of two networks: its skinning-MLP row is 0.6 s above session 7's. The ghost-free session-4 SDFs give smaller shells, the likely reason for the
 faster extractions. Session 5 adds the latent search, 3.1 s, whose marching cubes and renders
 are in those rows too. Session 6's surface tracking evaluates f at every garment vertex in the
 forward pass: SDF 0.4 → 2.4 s.)
