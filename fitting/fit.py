@@ -42,7 +42,8 @@ deterministic):
 session 3 with nothing else running; the closest-vertex baseline took 60.3 s, 45.0 s, 46.6 s,
 46.2 s, 54.0 s and 64.6 s in the same runs; sessions 7 and 8 changed only the weights, and both
 methods got slower, so the difference is the machine's, not the fit's. Session 8's Δx_θ is a
-mean of two networks: its skinning-MLP row is 0.6 s above session 7's. The ghost-free session-4 SDFs give smaller shells, the likely reason for the
+mean of two networks; the session-7 single network, benchmarked right after it, took 64.1 s
+(skinning MLPs 10.0 s), so the second network's cost is inside the noise. The ghost-free session-4 SDFs give smaller shells, the likely reason for the
 faster extractions. Session 5 adds the latent search, 3.1 s, whose marching cubes and renders
 are in those rows too. Session 6's surface tracking evaluates f at every garment vertex in the
 forward pass: SDF 0.4 → 2.4 s.)
