@@ -276,11 +276,18 @@ def markdown(results: dict) -> str:
 
 
 TABLES = ("recon", "deform_easy", "deform_hard", "deform_sdf", "order")
+ORDER_ABLATION = "{runs}/deform_{cls}_ablation/{cls}_skinning.safetensors"
 
 
 def evaluate(data_dir: Path, weights: Path, runs: Path, classes: list[str], body, resolution: int = 129,
-             max_garments: int = 0, max_frames: int = 0, progress: bool = True, tables=TABLES) -> dict:
-    """The ``tables`` (default: every one) for every class; missing weights or splits are noted, not fatal."""
+             max_garments: int = 0, max_frames: int = 0, progress: bool = True, tables=TABLES,
+             order_ablation: str = ORDER_ABLATION, order_reference: str | None = None) -> dict:
+    """The ``tables`` (default: every one) for every class; missing weights or splits are noted, not fatal.
+
+    ``order_ablation`` / ``order_reference``: the skinning files of the L_order table, without and
+    with L_order, ``{cls}`` and ``{runs}`` filled in; reference None: the weights evaluated. A fair
+    ablation compares two single networks trained alike but for λ_order, not a network with the
+    shipped ensemble."""
     from dig_models.garment_model import load_skinning
     from dig_models.train_sdf import train_sequences
 
@@ -315,14 +322,20 @@ def evaluate(data_dir: Path, weights: Path, runs: Path, classes: list[str], body
         if "deform_sdf" in tables:
             tab["deform_sdf"] = deform_sdf_table(cls, data_dir, weights, runs, ours, body, resolution, max_garments,
                                                  max_frames, progress)
-        abl = runs / f"deform_{cls}_ablation" / f"{cls}_skinning.safetensors"
-        if "order" in tables and abl.is_file() and easy:
+        abl = Path(order_ablation.format(cls=cls, runs=runs))
+        ref = Path(order_reference.format(cls=cls, runs=runs)) if order_reference else sk_path
+        if "order" in tables and abl.is_file() and ref.is_file() and easy:
             no_order, meta = load_skinning(abl)
-            lo = meta.get("training", {}).get("deform", {}).get("train_config", {}).get("lambda_order")
-            tab["order"] = deform_table(cls, easy, "easy", {f"w/o L_order (λ={lo})": no_order, "w/ L_order": ours},
-                                        body, max_frames, progress)
+            with_order, ref_meta = (ours, None) if ref == sk_path else load_skinning(ref)
+            lam = [(m or {}).get("training", {}).get("deform", {}).get("train_config", {}).get("lambda_order")
+                   for m in (meta, ref_meta)]
+            t = deform_table(cls, easy, "easy", {f"w/o L_order (λ={lam[0]})": no_order,
+                                                 "w/ L_order" + (f" (λ={lam[1]})" if lam[1] is not None else ""):
+                                                 with_order}, body, max_frames, progress)
+            tab["order"] = {row: {**v, "file": str(p)} for (row, v), p in zip(t.items(), (abl, ref))}
         elif "order" in tables:
-            tab["order_missing"] = f"{abl} not found (train with `dig train deform --garment {cls} --lambda-order 0`)"
+            tab["order_missing"] = (f"{abl if not abl.is_file() else ref} not found (train with "
+                                    f"`dig train deform --garment {cls} --lambda-order 0 --run-dir {abl.parent}`)")
         res["classes"][cls] = tab
     res["seconds"] = round(time.time() - t0, 1)
     return res
@@ -365,7 +378,8 @@ def run_eval_models(args) -> int:
                 raise ValueError(f"{old}: made with {k}={prev[k]!r}, this run has {v!r}; "
                                  "use another --out or recompute every table")
     res = evaluate(data, weights_dir(args.weights), Path(args.runs), classes, load_body_model(args.body),
-                   args.resolution, args.max_garments, args.max_frames, tables=tables)
+                   args.resolution, args.max_garments, args.max_frames, tables=tables,
+                   order_ablation=args.order_ablation, order_reference=args.order_reference)
     if prev is not None:
         for cls, tab in res["classes"].items():
             merged = {k: v for k, v in prev["classes"].get(cls, {}).items()

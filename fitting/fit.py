@@ -105,6 +105,7 @@ import numpy as np
 import torch
 
 from dig_models.body import BodyModel
+from dig_models.denormals import flush_denormals
 from dig_models.garment_model import GarmentModel
 from dig_models.garment_space import denormalize, normalize
 from dig_models.meshing import MeshingConfig, differentiable_surface
@@ -201,6 +202,10 @@ class FitConfig:
             Alone, the skinning field's 13,718-way softmax runs 1.3–1.7 s per 10k points on 2
             threads and 2.4 s on 1, but inside a fit (drjit's pool beside it, a loaded machine)
             2 threads made marching cubes + skinning 45 s instead of 20 s. (Default: 1)
+        flush_denormals: torch flushes denormal floats (|x| < 1.2e-38) to zero while fitting
+            (``torch.set_flush_denormal``, the calling thread, which runs the loop's torch ops on
+            ``torch_threads`` = 1; :mod:`dig_models.denormals`). w(x) of 6,000 points took 2.2 s,
+            flushed 0.94 s; a whole fit 73.0 → 58.9 s on a loaded machine. (Default: True)
     """
 
     iters: int = 150
@@ -239,6 +244,7 @@ class FitConfig:
     latent_search: bool = True
     latent_prior_centre: str = "start"
     latent_search_skinning: str = "closest"
+    flush_denormals: bool = True
 
     def __post_init__(self):
         if self.latent_prior_centre not in ("start", "mean"):
@@ -745,7 +751,8 @@ class Fitter:
                 torch.set_num_threads(self.config.torch_threads)
             for q, _ in frozen:
                 q.requires_grad_(False)
-            return self._run()
+            with flush_denormals(self.config.flush_denormals):
+                return self._run()
         finally:
             torch.set_num_threads(threads)
             for q, r in frozen:

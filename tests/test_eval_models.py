@@ -133,3 +133,27 @@ def test_eval_models_one_class_keeps_the_other(setup, capsys):
     res = json.loads((out / "eval_models.json").read_text())
     assert res["classes"]["lower"] == lower and "ours" in res["classes"]["upper"]["deform_hard"]
     assert set(res["classes"]["upper"]) >= {"recon", "deform_easy", "deform_hard", "deform_sdf", "order"}
+
+
+def test_eval_models_order_pair_from_named_files(setup, capsys):
+    """--order-ablation / --order-reference pick the two networks of the L_order table ({cls} and
+    {runs} filled in); the same file on both sides gives the same figures; a missing one is noted."""
+    from fitting.cli import main
+
+    data, w, runs, root = setup
+    out = root / "report_order"
+    ref = root / "order_ref" / "upper_skinning.safetensors"
+    ref.parent.mkdir()
+    shutil.copy(w / "upper_skinning.safetensors", ref)
+    args = ["eval", "models", "--data", str(data), "--weights", str(w), "--runs", str(runs), "--out", str(out),
+            "--garment", "upper", "--resolution", "33", "--tables", "order",
+            "--order-ablation", "{runs}/deform_{cls}_ablation/{cls}_skinning.safetensors"]
+    assert main(args + ["--order-reference", str(root / "order_ref" / "{cls}_skinning.safetensors")]) == 0
+    t = json.loads((out / "eval_models.json").read_text())["classes"]["upper"]["order"]
+    (no, a), (yes, b) = t.items()
+    assert no.startswith("w/o L_order") and yes.startswith("w/ L_order (λ=")
+    assert a["file"] == str(runs / "deform_upper_ablation" / "upper_skinning.safetensors") and b["file"] == str(ref)
+    assert a["ED"] == pytest.approx(b["ED"]) and a["IR"] == pytest.approx(b["IR"])  # one network on both sides
+    assert "file" not in capsys.readouterr().out.split("L_order ablation")[1].split("\n")[2]  # not a column
+    assert main(args + ["--order-reference", str(root / "nope_{cls}.safetensors")]) == 0
+    assert "nope_upper.safetensors not found" in capsys.readouterr().out
