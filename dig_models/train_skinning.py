@@ -358,7 +358,9 @@ def _prepared_sequences(run_dir: Path, seqs: list[dict], model, body, canonical_
     """:func:`prepare_sequence` of every sequence, cached per sequence in ``run_dir/prepared.pt``.
 
     The w(x) pass over each sequence's template and shell points is the slow part of a deform
-    run's start (7–12 min for 48 garments on this machine's CPU); a resumed run loads it instead.
+    run's start (7–12 min for 48 garments on this machine's CPU; 4.3 min for 72 since
+    :meth:`GarmentSkinning.prepare` flushes denormals, with four jobs on the 2 cores); a resumed
+    run loads it instead.
     A sequence's entry is reused when the blend file, the settings that shape it and the
     sequence's files are unchanged, so a run on a grown dataset prepares only the new sequences
     (copy an earlier run's ``prepared.pt`` into the new run folder). The cache is rewritten
