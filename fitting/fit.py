@@ -31,20 +31,23 @@ iterations, this project's 2-core CPU machine while other jobs ran on it; second
 ±25 % with that load, and IoUs by ±0.05 between runs because drjit's scatter-add order is not
 deterministic):
 
-| | before | after (loaded) | session 3, idle | session 4, idle | session 5, idle | session 6, idle | session 7, idle | session 8, idle |
-|---|---|---|---|---|---|---|---|---|
-| total | 370 s | 61–77 s | 53.2 s | 45.9 s | 47.6 s | 46.6 s | 50.4 s | 60.3 s |
-| global / body / garments stages | 16 / 29 / 314 | 6–7 / 6–13 / 42–46 | 4.4 / 7.1 / 35.7 | 3.5 / 6.4 / 32.1 | 3.7 / 6.5 / 33.3 | 3.4 / 6.2 / 32.6 | 4.1 / 6.7 / 34.6 | 4.5 / 8.2 / 41.3 |
-| marching cubes / skinning MLPs / SDF | 61 / 38 / 33 | 9–10 / 11–15 / 0.6–0.8 | 8.2 / 8.9 / 0.6 | 6.2 / 7.8 / 0.4 | 8.9 / 6.5 / 0.4 | 8.1 / 6.2 / 2.4 | 9.3 / 7.4 / 2.6 | 11.0 / 8.0 / 3.0 |
-| render / backward / collision step | 32 / 154 / – | 10–14 / 23–30 / – | 7.2 / 18.5 / 0.9 | 6.7 / 16.8 / 0.9 | 6.8 / 15.6 / 0.9 | 6.6 / 15.2 / 0.8 | 7.1 / 16.5 / 0.9 | 8.4 / 18.8 / 1.0 |
+| | before | after (loaded) | session 3, idle | session 6, idle | session 8, idle | session 10, idle |
+|---|---|---|---|---|---|---|
+| total | 370 s | 61–77 s | 53.2 s | 46.6 s | 60.3 s | 51.2 s |
+| global / body / garments stages | 16 / 29 / 314 | 6–7 / 6–13 / 42–46 | 4.4 / 7.1 / 35.7 | 3.4 / 6.2 / 32.6 | 4.5 / 8.2 / 41.3 | 4.0 / 8.5 / 34.9 |
+| marching cubes / skinning MLPs / SDF | 61 / 38 / 33 | 9–10 / 11–15 / 0.6–0.8 | 8.2 / 8.9 / 0.6 | 8.1 / 6.2 / 2.4 | 11.0 / 8.0 / 3.0 | 7.9 / 4.5 / 2.6 |
+| render / backward / collision step | 32 / 154 / – | 10–14 / 23–30 / – | 7.2 / 18.5 / 0.9 | 6.6 / 15.2 / 0.8 | 8.4 / 18.8 / 1.0 | 7.6 / 19.0 / 0.9 |
 
-(The last six columns are ``benchmarks/fit.py --repeats 3``, median, on the example remade in
-session 3 with nothing else running; the closest-vertex baseline took 60.3 s, 45.0 s, 46.6 s,
-46.2 s, 54.0 s and 64.6 s in the same runs; sessions 7 and 8 changed only the weights, and both
-methods got slower, so the difference is the machine's, not the fit's. Session 8's Δx_θ is a
-mean of two networks; the session-7 single network, benchmarked right after it, took 64.1 s
-(skinning MLPs 10.0 s), so the second network's cost is inside the noise. The ghost-free session-4 SDFs give smaller shells, the likely reason for the
-faster extractions. Session 5 adds the latent search, 3.1 s, whose marching cubes and renders
+(The idle columns are ``benchmarks/fit.py --repeats 3``, median, on the example remade in
+session 3 with nothing else running; the closest-vertex baseline took 60.3 s, 46.2 s, 64.6 s
+and 46.7 s in the same runs; sessions 4, 5 and 7 measured 45.9, 47.6 and 50.4 s (git history
+has their rows). Session 8 changed only the weights (Δx_θ a mean of two networks; the
+session-7 single network, benchmarked right after it, took 64.1 s, so the second network's
+cost is inside the noise), and both methods got slower: the difference is the machine's, not
+the fit's. Session 10 flushes denormals (``flush_denormals``); in the same session with
+``--set flush_denormals=False`` the fit took 56.6 s (skinning MLPs 5.8 s, marching cubes
+8.9 s). The ghost-free session-4 SDFs give smaller shells, the likely reason for the faster
+extractions. Session 5 adds the latent search, 3.1–3.3 s, whose marching cubes and renders
 are in those rows too. Session 6's surface tracking evaluates f at every garment vertex in the
 forward pass: SDF 0.4 → 2.4 s.)
 
@@ -53,8 +56,10 @@ OpenMP threads beside drjit's pool made a garment iteration 4× slower); the gar
 evaluated lazily in the backward pass at silhouette vertices only (:func:`lazy_surface`; since
 session 6 only with ``surface_tracking=False``);
 the garment stage at 192² with 2 spp and its last 10 iterations at full resolution;
-re-extraction every 10 iterations at 97³ with 6,000 faces; model weights frozen. Tried and
-not kept: 2 torch threads for the extractions (slower inside a fit: 45 s instead of 20 s of
+re-extraction every 10 iterations at 97³ with 6,000 faces; denormal floats flushed to zero
+(a sixth of w(x)'s softmax outputs are denormal; −10 % idle, −20 % on a loaded machine); model
+weights frozen. Tried and not kept: decimating the rendered body (27k → 8k triangles saved
+20 ms per iteration, body IoU fidelity 0.991); 2 torch threads for the extractions (slower inside a fit: 45 s instead of 20 s of
 marching cubes + skinning), 1 drjit thread (no gain), spp 2 in the global/body stages (no
 gain), 1 spp in the garment stage (the backward 33 → 32 s at 256² vs 2 spp at 192², and a
 noisier body IoU). A render's fixed cost is Mitsuba's scene update after new vertex
@@ -205,7 +210,8 @@ class FitConfig:
         flush_denormals: torch flushes denormal floats (|x| < 1.2e-38) to zero while fitting
             (``torch.set_flush_denormal``, the calling thread, which runs the loop's torch ops on
             ``torch_threads`` = 1; :mod:`dig_models.denormals`). w(x) of 6,000 points took 2.2 s,
-            flushed 0.94 s; a whole fit 73.0 → 58.9 s on a loaded machine. (Default: True)
+            flushed 0.94 s; a whole fit 73.0 → 58.9 s on a loaded machine, 56.6 → 51.2 s on an idle
+            one (``benchmarks/fit.py``). (Default: True)
     """
 
     iters: int = 150
