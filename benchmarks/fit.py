@@ -15,34 +15,19 @@ and renders are also counted in ``marching_cubes_s`` and ``render_s``.
 from __future__ import annotations
 
 import argparse
-import ast
 import statistics
 import sys
 import tempfile
-from dataclasses import fields, replace
+from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from fitting.fit import FitConfig  # noqa: E402
+from fitting.fit import FitConfig, config_overrides  # noqa: E402
 from fitting.fit_command import read_inputs, run_fit  # noqa: E402
 
 COMPONENTS = ("marching_cubes_s", "skinning_mlps_s", "sdf_s", "body_s", "render_s", "backward_s", "interp_s",
               "collision_s", "latent_search_s")
-
-
-def parse_overrides(items: list[str]) -> dict:
-    names = {f.name for f in fields(FitConfig)}
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or key not in names:
-            raise SystemExit(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(names))}")
-        try:
-            out[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            out[key] = value
-    return out
 
 
 def main() -> None:
@@ -57,7 +42,7 @@ def main() -> None:
     ex = Path(args.example)
     inputs = read_inputs(str(ex / "seg.png"), "cihp", camera=str(ex / "camera.json"), keypoints=str(ex / "keypoints.json"))
     cfg = replace(FitConfig(resolution=args.resolution), **({"iters": args.iters} if args.iters else {}),
-                  **parse_overrides(args.set))
+                  **config_overrides(args.set))
     rows = {}
     kinds = ("learned", "closest") if args.skinning == "both" else (args.skinning,)
     for skinning in kinds:

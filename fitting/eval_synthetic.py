@@ -94,7 +94,7 @@ def truth_metrics(truth: dict, garment: str, body) -> dict:
 
 def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resolution: int,
              variants: tuple[str, ...] = VARIANTS, latent_search: bool = True,
-             surface_tracking: bool = True) -> dict:
+             surface_tracking: bool = True, overrides: dict | None = None) -> dict:
     import torch
     from tqdm import tqdm
 
@@ -109,12 +109,15 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
     if not (data_dir / "index.json").is_file():
         raise FileNotFoundError(f"{data_dir}: no dataset here (index.json missing); run `dig data make`")
     body = load_body_model("anny")
-    cfg = FitConfig(seed=seed, resolution=resolution, latent_search=latent_search, surface_tracking=surface_tracking)
+    overrides = dict(overrides or {})
+    cfg = replace(FitConfig(seed=seed, resolution=resolution, latent_search=latent_search,
+                            surface_tracking=surface_tracking), **overrides)
     settings = out_dir / "settings.json"
     from dig_models.garment_model import weights_fingerprint
 
     # the weights too: resuming a folder after the shipped weights changed would mix two models
-    wanted = {"latent_search": latent_search, "surface_tracking": surface_tracking, "weights": weights_fingerprint()}
+    wanted = {"latent_search": latent_search, "surface_tracking": surface_tracking, "weights": weights_fingerprint(),
+              "overrides": overrides}
     if settings.is_file():  # resumed: the items already fitted must have been fitted the same way
         before = json.loads(settings.read_text())
         for key, value in wanted.items():  # a key the folder does not record predates it: not checked
@@ -225,8 +228,11 @@ def _cmd(args) -> int:
     for v in variants:
         if v not in VARIANTS:
             raise ValueError(f"--variants: unknown fit {v!r}; expected some of {', '.join(VARIANTS)}")
+    from fitting.fit import config_overrides
+
     summary = run_eval(args.n, args.out, args.data, args.iters, args.seed, args.resolution, variants,
-                       latent_search=not args.no_latent_search, surface_tracking=not args.no_surface_tracking)
+                       latent_search=not args.no_latent_search, surface_tracking=not args.no_surface_tracking,
+                       overrides=config_overrides(args.set))
     print(table_markdown(summary, args.n))
     return 0
 
@@ -265,4 +271,7 @@ def register(sub) -> None:
     p.add_argument("--no-surface-tracking", action="store_true",
                    help="garment vertices stay put between re-extractions (FitConfig.surface_tracking=False), "
                         "for the A/B")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a fitting.fit.FitConfig field for every fit (e.g. --set garment_lr_final=0.1), "
+                        "for an A/B; recorded in the folder's settings.json")
     p.set_defaults(func=_cmd)

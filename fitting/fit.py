@@ -163,6 +163,8 @@ class FitConfig:
             ``fine_iters`` iterations, which render at ``resolution``; 0: ``resolution``.
             (Default: 192)
         fine_iters: last iterations of the garment stage at full resolution. (Default: 10)
+        garment_lr_final: the step sizes of the garment stage follow a half cosine from their
+            value to this fraction of it at the stage's last iteration; 1: constant. (Default: 1.0)
         w_interpenetration: weight of the garment–body interpenetration penalty
             (:meth:`Fitter.interpenetration`), 0: off. Measured on the shipped example it
             trades IoU for IR (see the module doc), so it is off by default. (Default: 0.0)
@@ -237,6 +239,7 @@ class FitConfig:
     garment_spp: int = 2
     garment_resolution: int = 192
     fine_iters: int = 10
+    garment_lr_final: float = 1.0
     fit_mc_resolution: int = 97
     w_interpenetration: float = 0.0
     interpenetration_margin: float = 0.005
@@ -778,7 +781,11 @@ class Fitter:
             if stage == "garments" and c.latent_search:
                 self.choose_latents()
             opt = self._optimizer(stage)
+            base_lrs = [grp["lr"] for grp in opt.param_groups]
             for i in range(n):
+                if stage == "garments" and c.garment_lr_final != 1.0:
+                    for grp, lr in zip(opt.param_groups, base_lrs):
+                        grp["lr"] = lr * cosine_factor(i, n, c.garment_lr_final)
                 if stage == "garments":
                     self._level_now = self.fine_level if i >= n - c.fine_iters else self.garment_level
                     if i % c.reextract_every == 0:
@@ -834,6 +841,30 @@ class Fitter:
                          fitted_camera, masks, self.target, ious, self.history, dict(self.seconds), ir,
                          {k: {"losses": [x if math.isfinite(x) else None for x in v], "chosen": int(np.argmin(v)),
                               "candidates": self.latent_candidate_names[k]} for k, v in self.latent_scores.items()})
+
+
+def cosine_factor(i: int, n: int, final: float) -> float:
+    """Step-size factor of iteration ``i`` of ``n``: a half cosine from 1 (first) to ``final`` (last)."""
+    return final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * i / max(1, n - 1)))
+
+
+def config_overrides(items: list[str]) -> dict:
+    """``FIELD=VALUE`` strings (``--set`` of ``dig eval-synthetic`` and ``benchmarks/fit.py``) as
+    :class:`FitConfig` keyword arguments; values are Python literals, else strings."""
+    import ast
+    from dataclasses import fields
+
+    names = {f.name for f in fields(FitConfig)}
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in names:
+            raise ValueError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(names))}")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
 
 
 def candidate_latents(model: GarmentModel) -> list[torch.Tensor]:

@@ -257,3 +257,17 @@ def test_surface_tracking_moves_vertices_with_z_between_extractions(anny_body):
             assert torch.equal(x.detach(), x0)
         (gz,) = torch.autograd.grad(r.sum(), g.z)  # d|x|/dz₀ = 1 per vertex, in normalised units
         assert gz[0] == pytest.approx(len(r), rel=1e-3) and gz[1:].abs().max() < 1e-6
+
+
+def test_cosine_factor_and_config_overrides():
+    from fitting.fit import FitConfig, config_overrides, cosine_factor
+
+    f = [cosine_factor(i, 11, 0.1) for i in range(11)]
+    assert f[0] == pytest.approx(1.0) and f[-1] == pytest.approx(0.1) and f[5] == pytest.approx(0.55)
+    assert all(a > b for a, b in zip(f, f[1:]))
+    assert cosine_factor(3, 7, 1.0) == pytest.approx(1.0)
+    kw = config_overrides(["garment_lr_final=0.2", "spp=2", "latent_prior_centre=mean"])
+    assert kw == {"garment_lr_final": 0.2, "spp": 2, "latent_prior_centre": "mean"}
+    assert FitConfig(**kw).garment_lr_final == 0.2
+    with pytest.raises(ValueError, match="no_such_field"):
+        config_overrides(["no_such_field=1"])
