@@ -137,6 +137,10 @@ class FitConfig:
         lr_transl / lr_pose / lr_betas / lr_latent / lr_focal: Adam step sizes.
         w_silhouette: weight of the whole-person IoU. (Default: 1.0)
         w_keypoints: weight of the 2D keypoint term (pixels² / image diagonal², robust). (Default: 1.0)
+        keypoint_sigma: scale of the keypoint term's Geman-McClure robustifier, as a fraction of the
+            image diagonal: a keypoint much farther than this from its joint pulls on it little
+            (robust to wrong detections, but also to a limb the fit has put on the wrong side).
+            (Default: 0.02)
         w_pose_prior / w_shape_prior: prior weights. (Default: 0.02 / 0.01)
         w_latent: ‖z − z̄‖² regulariser, keeps z in the learned space. (Default: 0.05)
         mc_resolution: marching-cubes grid of the final garment extraction (the meshes written
@@ -227,6 +231,7 @@ class FitConfig:
     lr_focal: float = 0.01
     w_silhouette: float = 1.0
     w_keypoints: float = 1.0
+    keypoint_sigma: float = 0.02
     w_pose_prior: float = 0.02
     w_shape_prior: float = 0.01
     w_latent: float = 0.05
@@ -716,7 +721,7 @@ class Fitter:
             j = self._to_camera(out.joints[0, self._kp_index])
             uv = self.camera.project(j)
             d2 = ((uv - self._kp_xy) ** 2).sum(-1) / (self.camera.width ** 2 + self.camera.height ** 2)
-            sigma2 = 0.02 ** 2  # Geman-McClure: robust to wrong detections
+            sigma2 = c.keypoint_sigma ** 2  # Geman-McClure: robust to wrong detections
             terms["keypoints"] = c.w_keypoints * (self._kp_conf * d2 * sigma2 / (d2 + sigma2)).sum() / sigma2 / len(d2)
         if self.pose_prior is not None and stage != "global":
             terms["pose_prior"] = c.w_pose_prior * self.pose_prior.energy(p.pose).mean()
