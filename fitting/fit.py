@@ -168,7 +168,12 @@ class FitConfig:
             (Default: 192)
         fine_iters: last iterations of the garment stage at full resolution. (Default: 10)
         garment_lr_final: the step sizes of the garment stage follow a half cosine from their
-            value to this fraction of it at the stage's last iteration; 1: constant. (Default: 1.0)
+            value to this fraction of it at the stage's last iteration; 1: constant. The last
+            iterate of constant steps sits wherever the render noise and the coarse-to-fine switch
+            left it; on the first 10 items of ``dig eval-synthetic --variants ours`` (session 10)
+            0.1 raised the mean body IoU from 0.864 to 0.901 (better on 9 of 10 items) and the
+            garment IoU from 0.884 to 0.888; 0.03, 0.1 with lr_latent 0.02 or with w_latent 0.01
+            gave 0.891–0.896 mean IoU against 0.894. (Default: 0.1)
         w_interpenetration: weight of the garment–body interpenetration penalty
             (:meth:`Fitter.interpenetration`), 0: off. Measured on the shipped example it
             trades IoU for IR (see the module doc), so it is off by default. (Default: 0.0)
@@ -244,7 +249,7 @@ class FitConfig:
     garment_spp: int = 2
     garment_resolution: int = 192
     fine_iters: int = 10
-    garment_lr_final: float = 1.0
+    garment_lr_final: float = 0.1
     fit_mc_resolution: int = 97
     w_interpenetration: float = 0.0
     interpenetration_margin: float = 0.005
