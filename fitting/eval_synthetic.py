@@ -16,6 +16,25 @@ Per fit: CD (×10⁻⁴ m²) and NC (%) of the posed garment against the simulat
 the garment inside the fitted body, body MVE (mm) and the per-class IoU. The ``truth`` row is
 the IR of the simulated garment on its own body: where the body overlaps itself (thighs pressed
 together) the simulated cloth is inside the other part too, and a fit's IR is read against it.
+
+Figures (session 10, shipped weights, ``dig eval-synthetic --n 20 --out out/eval_s10_final``, 10 upper
+and 10 lower items, 2-core CPU, one fit at a time):
+
+| method / garment | CD (×10⁻⁴) | NC (%) | IR (%) | centred body MVE (mm) | mean IoU | s / fit |
+|---|---|---|---|---|---|---|
+| ours / upper | 605.5 | 70.8 | 1.05 | 73.0 | 0.892 | 32.5 |
+| ours / lower | 187.0 | 69.5 | 1.10 | 49.7 | 0.905 | 32.1 |
+| ours, GT body / upper | 5.45 | 85.6 | 1.26 | – | 0.901 | 42.0 |
+| ours, GT body / lower | 5.37 | 84.3 | 1.26 | – | 0.919 | 41.0 |
+| baseline / upper | 8.74 | 83.2 | 4.38 | – | 0.888 | 37.9 |
+| baseline / lower | 8.39 | 83.1 | 5.69 | – | 0.882 | 36.8 |
+| simulation / upper, lower | – | – | 2.47, 1.57 | – | – | – |
+
+The perturbed initialisation's centred MVE is 175.1 mm (−65 % after the fit). ``ours``' CD is
+taken in the camera frame and is dominated by the body's depth, which one view does not fix (the
+uncentred MVE is 171 / 130 mm); the GT-body rows measure the garment. Mean IoU is the mean of
+the body's and the garment's.
+
 Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks
 (so removing a variant's entry from an item's ``results.json`` redoes just that fit).

@@ -44,7 +44,9 @@ and 46.7 s in the same runs; sessions 4, 5 and 7 measured 45.9, 47.6 and 50.4 s 
 has their rows). Session 8 changed only the weights (Δx_θ a mean of two networks; the
 session-7 single network, benchmarked right after it, took 64.1 s, so the second network's
 cost is inside the noise), and both methods got slower: the difference is the machine's, not
-the fit's. Session 10 flushes denormals (``flush_denormals``); in the same session with
+the fit's. Session 10 flushes denormals (``flush_denormals``); after it decayed the garment stage's
+step sizes (``garment_lr_final`` 0.1) the fit took 47.5 s (IoU body / upper / lower 0.81 / 0.83 / 0.95,
+against 0.77 / 0.83 / 0.95 before). In the same session, with
 ``--set flush_denormals=False`` the fit took 56.6 s (skinning MLPs 5.8 s, marching cubes
 8.9 s). The ghost-free session-4 SDFs give smaller shells, the likely reason for the faster
 extractions. Session 5 adds the latent search, 3.1–3.3 s, whose marching cubes and renders
