@@ -176,6 +176,8 @@ class FitConfig:
             0.1 raised the mean body IoU from 0.864 to 0.901 (better on 9 of 10 items) and the
             garment IoU from 0.884 to 0.888; 0.03, 0.1 with lr_latent 0.02 or with w_latent 0.01
             gave 0.891–0.896 mean IoU against 0.894. (Default: 0.1)
+        body_lr_final: the same for the ``body`` stage. On the same 10 items 0.1 gave a mean IoU of
+            0.895 against 0.894 (and 180 iterations 0.895), so it is off. (Default: 1.0)
         w_interpenetration: weight of the garment–body interpenetration penalty
             (:meth:`Fitter.interpenetration`), 0: off. Measured on the shipped example it
             trades IoU for IR (see the module doc), so it is off by default. (Default: 0.0)
@@ -252,6 +254,7 @@ class FitConfig:
     garment_resolution: int = 192
     fine_iters: int = 10
     garment_lr_final: float = 0.1
+    body_lr_final: float = 1.0
     fit_mc_resolution: int = 97
     w_interpenetration: float = 0.0
     interpenetration_margin: float = 0.005
@@ -795,9 +798,10 @@ class Fitter:
             opt = self._optimizer(stage)
             base_lrs = [grp["lr"] for grp in opt.param_groups]
             for i in range(n):
-                if stage == "garments" and c.garment_lr_final != 1.0:
+                final = {"garments": c.garment_lr_final, "body": c.body_lr_final}.get(stage, 1.0)
+                if final != 1.0:
                     for grp, lr in zip(opt.param_groups, base_lrs):
-                        grp["lr"] = lr * cosine_factor(i, n, c.garment_lr_final)
+                        grp["lr"] = lr * cosine_factor(i, n, final)
                 if stage == "garments":
                     self._level_now = self.fine_level if i >= n - c.fine_iters else self.garment_level
                     if i % c.reextract_every == 0:
