@@ -41,8 +41,11 @@ def main() -> None:
     args = ap.parse_args()
     ex = Path(args.example)
     inputs = read_inputs(str(ex / "seg.png"), "cihp", camera=str(ex / "camera.json"), keypoints=str(ex / "keypoints.json"))
-    cfg = replace(FitConfig(resolution=args.resolution), **({"iters": args.iters} if args.iters else {}),
-                  **config_overrides(args.set))
+    try:
+        overrides = config_overrides(args.set)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    cfg = replace(FitConfig(resolution=args.resolution), **({"iters": args.iters} if args.iters else {}), **overrides)
     rows = {}
     kinds = ("learned", "closest") if args.skinning == "both" else (args.skinning,)
     for skinning in kinds:
