@@ -143,6 +143,10 @@ class FitConfig:
             image diagonal: a keypoint much farther than this from its joint pulls on it little
             (robust to wrong detections, but also to a limb the fit has put on the wrong side).
             (Default: 0.02)
+        keypoint_sigma_start: > 0: the scale starts at this value in the ``global`` stage and
+            shrinks geometrically to ``keypoint_sigma`` by the end of the ``body`` stage, so a limb
+            that starts far from its keypoints is still pulled towards them; 0: constant.
+            (Default: 0.0)
         w_pose_prior / w_shape_prior: prior weights. (Default: 0.02 / 0.01)
         w_latent: ‖z − z̄‖² regulariser, keeps z in the learned space. (Default: 0.05)
         mc_resolution: marching-cubes grid of the final garment extraction (the meshes written
@@ -241,6 +245,7 @@ class FitConfig:
     w_silhouette: float = 1.0
     w_keypoints: float = 1.0
     keypoint_sigma: float = 0.02
+    keypoint_sigma_start: float = 0.0
     w_pose_prior: float = 0.02
     w_shape_prior: float = 0.01
     w_latent: float = 0.05
@@ -467,6 +472,7 @@ class Fitter:
                        "backward": 0.0, "interp": 0.0, "collision": 0.0, "latent_search": 0.0}
         self.progress = progress
         self._kp_index = None
+        self._kp_sigma = config.keypoint_sigma
         if keypoints is not None:
             self._kp_index = torch.tensor([body.joint_index(j) for j in keypoints.joints])
             self._kp_xy = torch.as_tensor(keypoints.xy, dtype=torch.float32)
@@ -731,7 +737,7 @@ class Fitter:
             j = self._to_camera(out.joints[0, self._kp_index])
             uv = self.camera.project(j)
             d2 = ((uv - self._kp_xy) ** 2).sum(-1) / (self.camera.width ** 2 + self.camera.height ** 2)
-            sigma2 = c.keypoint_sigma ** 2  # Geman-McClure: robust to wrong detections
+            sigma2 = self._kp_sigma ** 2  # Geman-McClure: robust to wrong detections
             terms["keypoints"] = c.w_keypoints * (self._kp_conf * d2 * sigma2 / (d2 + sigma2)).sum() / sigma2 / len(d2)
         if self.pose_prior is not None and stage != "global":
             terms["pose_prior"] = c.w_pose_prior * self.pose_prior.energy(p.pose).mean()
@@ -745,6 +751,15 @@ class Fitter:
                 terms["interpenetration"] = c.w_interpenetration * self.interpenetration(out.vertices[0], posed)
         total = sum(terms.values())
         return total, {k: float(v.detach()) for k, v in terms.items()}
+
+    def _keypoint_sigma(self, stage: str, i: int, n: int) -> float:
+        """The keypoint robustifier's scale at iteration ``i`` of ``n`` of ``stage``."""
+        c = self.config
+        if c.keypoint_sigma_start <= 0 or stage not in ("global", "body"):
+            return c.keypoint_sigma
+        n_global, n_body, _ = c.stage_iters(bool(self.garments))
+        t = (i + (n_global if stage == "body" else 0)) / max(1, n_global + n_body - 1)
+        return c.keypoint_sigma_start * (c.keypoint_sigma / c.keypoint_sigma_start) ** t
 
     def _optimizer(self, stage: str) -> torch.optim.Optimizer:
         c, p = self.config, self.params
@@ -798,6 +813,7 @@ class Fitter:
             opt = self._optimizer(stage)
             base_lrs = [grp["lr"] for grp in opt.param_groups]
             for i in range(n):
+                self._kp_sigma = self._keypoint_sigma(stage, i, n)
                 final = {"garments": c.garment_lr_final, "body": c.body_lr_final}.get(stage, 1.0)
                 if final != 1.0:
                     for grp, lr in zip(opt.param_groups, base_lrs):
