@@ -145,8 +145,11 @@ class FitConfig:
             (Default: 0.02)
         keypoint_sigma_start: > 0: the scale starts at this value in the ``global`` stage and
             shrinks geometrically to ``keypoint_sigma`` by the end of the ``body`` stage, so a limb
-            that starts far from its keypoints is still pulled towards them; 0: constant.
-            (Default: 0.0)
+            that starts far from its keypoints is still pulled towards them; 0: constant. On the
+            first 10 items of ``dig eval-synthetic --variants ours`` (session 10) 0.2 gave centred
+            MVE 64.6 mm against 71.4 but mean IoU 0.892 against 0.894, and it did not free the
+            leg that item 008 crosses over the other (knee / ankle 44 / 56 px off either way), so
+            it is off. (Default: 0.0)
         w_pose_prior / w_shape_prior: prior weights. (Default: 0.02 / 0.01)
         w_latent: ‖z − z̄‖² regulariser, keeps z in the learned space. (Default: 0.05)
         mc_resolution: marching-cubes grid of the final garment extraction (the meshes written
