@@ -136,7 +136,7 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
 
     # the weights too: resuming a folder after the shipped weights changed would mix two models
     wanted = {"latent_search": latent_search, "surface_tracking": surface_tracking, "weights": weights_fingerprint(),
-              "overrides": overrides}
+              "overrides": json.loads(json.dumps(overrides))}  # as settings.json reads back (tuples → lists)
     if settings.is_file():  # resumed: the items already fitted must have been fitted the same way
         before = json.loads(settings.read_text())
         for key, value in wanted.items():  # a key the folder does not record predates it: not checked

@@ -142,40 +142,10 @@ class FitConfig:
         keypoint_sigma: scale of the keypoint term's Geman-McClure robustifier, as a fraction of the
             image diagonal: a keypoint much farther than this from its joint pulls on it little
             (robust to wrong detections, but also to a limb the fit has put on the wrong side).
-            (Default: 0.02)
-        keypoint_sigma_start: > 0: the scale starts at this value in the ``global`` stage and
-            shrinks geometrically to ``keypoint_sigma`` by the end of the ``body`` stage, so a limb
-            that starts far from its keypoints is still pulled towards them; 0: constant. On the
-            first 10 items of ``dig eval-synthetic --variants ours`` (session 10) 0.2 gave centred
-            MVE 64.6 mm against 71.4 but mean IoU 0.892 against 0.894, and it did not free the
-            leg that item 008 crosses over the other (knee / ankle 44 / 56 px off either way), so
-            it is off. (Default: 0.0)
-        w_pose_prior / w_shape_prior: prior weights. (Default: 0.02 / 0.01)
-        w_latent: ‖z − z̄‖² regulariser, keeps z in the learned space. (Default: 0.05)
-        mc_resolution: marching-cubes grid of the final garment extraction (the meshes written
-            out). (Default: 129)
-        fit_mc_resolution: marching-cubes grid of the re-extractions while fitting, at most
-            ``mc_resolution``; 0: ``mc_resolution``. 97 evaluates the SDF at ~30 % fewer grid
-            nodes than 129 (0.5–0.8 s instead of 0.9–1.0 s per garment) and still resolves the
-            ~2 cm shell (grid step 1.3 cm). (Default: 97)
-        reextract_every: iterations between garment re-extractions; z moves little in 10
-            iterations (lr 0.01) and each re-extraction of two garments costs ~1.5–3 s.
-            (Default: 10)
-        top_k: sparse w(x) entries kept per garment vertex. (Default: 32)
-        max_garment_faces: garment meshes are decimated (quadric, fast-simplification) to
-            at most this many faces while fitting — the shell of a pair of trousers has ~65k
-            faces at 129³, and render, backward and skinning costs grow with it; the final
-            extraction written out is not decimated. (Default: 6000)
-        optimise_body: False keeps the initial body fixed and fits the garments only
-            (all iterations go to the garment stage). (Default: True)
-        seed: render-noise seed. (Default: 0)
-        garment_spp: samples per pixel in the garment stage, for the primal image and the
-            projective (silhouette) gradient samples alike; the backward cost is proportional to
-            it (spp × pixels silhouette samples). (Default: 2)
-        garment_resolution: longest side of the masks in the garment stage except its last
-            ``fine_iters`` iterations, which render at ``resolution``; 0: ``resolution``.
-            (Default: 192)
-        fine_iters: last iterations of the garment stage at full resolution. (Default: 10)
+            On the first 10 items of ``dig eval-synthetic --variants ours`` (session 10) 0.05, or a
+            scale shrinking from 0.2 to 0.02 over the global and body stages, gave mean IoU
+            0.892 against 0.894, and neither freed the leg that item 008 crosses over the other
+            (knee / ankle 44 / 56 px off either way). (Default: 0.02)
         garment_lr_final: the step sizes of the garment stage follow a half cosine from their
             value to this fraction of it at the stage's last iteration; 1: constant. The last
             iterate of constant steps sits wherever the render noise and the coarse-to-fine switch
@@ -248,7 +218,6 @@ class FitConfig:
     w_silhouette: float = 1.0
     w_keypoints: float = 1.0
     keypoint_sigma: float = 0.02
-    keypoint_sigma_start: float = 0.0
     w_pose_prior: float = 0.02
     w_shape_prior: float = 0.01
     w_latent: float = 0.05
@@ -475,7 +444,6 @@ class Fitter:
                        "backward": 0.0, "interp": 0.0, "collision": 0.0, "latent_search": 0.0}
         self.progress = progress
         self._kp_index = None
-        self._kp_sigma = config.keypoint_sigma
         if keypoints is not None:
             self._kp_index = torch.tensor([body.joint_index(j) for j in keypoints.joints])
             self._kp_xy = torch.as_tensor(keypoints.xy, dtype=torch.float32)
@@ -740,7 +708,7 @@ class Fitter:
             j = self._to_camera(out.joints[0, self._kp_index])
             uv = self.camera.project(j)
             d2 = ((uv - self._kp_xy) ** 2).sum(-1) / (self.camera.width ** 2 + self.camera.height ** 2)
-            sigma2 = self._kp_sigma ** 2  # Geman-McClure: robust to wrong detections
+            sigma2 = c.keypoint_sigma ** 2  # Geman-McClure: robust to wrong detections
             terms["keypoints"] = c.w_keypoints * (self._kp_conf * d2 * sigma2 / (d2 + sigma2)).sum() / sigma2 / len(d2)
         if self.pose_prior is not None and stage != "global":
             terms["pose_prior"] = c.w_pose_prior * self.pose_prior.energy(p.pose).mean()
@@ -754,15 +722,6 @@ class Fitter:
                 terms["interpenetration"] = c.w_interpenetration * self.interpenetration(out.vertices[0], posed)
         total = sum(terms.values())
         return total, {k: float(v.detach()) for k, v in terms.items()}
-
-    def _keypoint_sigma(self, stage: str, i: int, n: int) -> float:
-        """The keypoint robustifier's scale at iteration ``i`` of ``n`` of ``stage``."""
-        c = self.config
-        if c.keypoint_sigma_start <= 0 or stage not in ("global", "body"):
-            return c.keypoint_sigma
-        n_global, n_body, _ = c.stage_iters(bool(self.garments))
-        t = (i + (n_global if stage == "body" else 0)) / max(1, n_global + n_body - 1)
-        return c.keypoint_sigma_start * (c.keypoint_sigma / c.keypoint_sigma_start) ** t
 
     def _optimizer(self, stage: str) -> torch.optim.Optimizer:
         c, p = self.config, self.params
@@ -816,7 +775,6 @@ class Fitter:
             opt = self._optimizer(stage)
             base_lrs = [grp["lr"] for grp in opt.param_groups]
             for i in range(n):
-                self._kp_sigma = self._keypoint_sigma(stage, i, n)
                 final = {"garments": c.garment_lr_final, "body": c.body_lr_final}.get(stage, 1.0)
                 if final != 1.0:
                     for grp, lr in zip(opt.param_groups, base_lrs):
@@ -889,16 +847,23 @@ def config_overrides(items: list[str]) -> dict:
     import ast
     from dataclasses import fields
 
-    names = {f.name for f in fields(FitConfig)}
+    defaults = {f.name: f.default for f in fields(FitConfig)}
+    names = set(defaults)
     out = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or key not in names:
             raise ValueError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(names))}")
         try:
-            out[key] = ast.literal_eval(value)
+            v = ast.literal_eval(value)
         except (ValueError, SyntaxError):
-            out[key] = value
+            v = value
+        default = defaults[key]
+        if isinstance(default, float) and type(v) is int:
+            v = float(v)
+        if type(v) is not type(default):  # caught here, not deep inside the first fit
+            raise ValueError(f"--set {item!r}: {key} takes a {type(default).__name__} (default {default!r})")
+        out[key] = v
     return out
 
 

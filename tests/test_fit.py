@@ -269,23 +269,9 @@ def test_cosine_factor_and_config_overrides():
     kw = config_overrides(["garment_lr_final=0.2", "spp=2", "latent_prior_centre=mean"])
     assert kw == {"garment_lr_final": 0.2, "spp": 2, "latent_prior_centre": "mean"}
     assert FitConfig(**kw).garment_lr_final == 0.2
+    assert config_overrides(["garment_lr_final=1"]) == {"garment_lr_final": 1.0}
     with pytest.raises(ValueError, match="no_such_field"):
         config_overrides(["no_such_field=1"])
+    with pytest.raises(ValueError, match="iters takes a int"):
+        config_overrides(["iters=abc"])
 
-
-def test_keypoint_sigma_schedule():
-    from types import SimpleNamespace
-
-    from fitting.fit import FitConfig, Fitter
-
-    cfg = FitConfig(iters=100, keypoint_sigma=0.02, keypoint_sigma_start=0.2)
-    n_global, n_body, n_garments = cfg.stage_iters(True)
-    fake = SimpleNamespace(config=cfg, garments={"upper": None})
-    sig = lambda stage, i, n: Fitter._keypoint_sigma(fake, stage, i, n)  # noqa: E731
-    assert sig("global", 0, n_global) == pytest.approx(0.2)
-    assert sig("body", n_body - 1, n_body) == pytest.approx(0.02)
-    assert sig("garments", 0, n_garments) == pytest.approx(0.02)
-    seq = [sig("global", i, n_global) for i in range(n_global)] + [sig("body", i, n_body) for i in range(n_body)]
-    assert all(a > b for a, b in zip(seq, seq[1:]))
-    off = SimpleNamespace(config=FitConfig(keypoint_sigma=0.03), garments={})
-    assert Fitter._keypoint_sigma(off, "global", 0, 30) == 0.03
