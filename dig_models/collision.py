@@ -25,6 +25,7 @@ import torch
 from data.mesh_queries import MeshQuery
 
 DEFAULT_MARGIN = 0.004  # metres: a face centroid between two pushed vertices stays outside on curved skin
+BURIED_PROBE = 0.001    # metres: a body face is buried when this far out along its normal is inside the body
 
 
 class BodyCollider:
@@ -40,6 +41,7 @@ class BodyCollider:
         self.faces = torch.as_tensor(faces, dtype=torch.long)
         self.margin, self.max_distance = float(margin), float(max_distance)
         self._query: MeshQuery | None = None
+        self._exposed: tuple[MeshQuery, torch.Tensor] | None = None  # per update, built on demand
         self.vertices: torch.Tensor | None = None
 
     def update(self, vertices: torch.Tensor) -> "BodyCollider":
@@ -49,7 +51,23 @@ class BodyCollider:
         else:
             self._query.update(vertices.detach())
         self.vertices = vertices
+        self._exposed = None
         return self
+
+    def buried_faces(self) -> torch.Tensor:
+        """(F,) bool: body faces inside another part of the body (an arm pressed into the
+        torso, thighs into each other): the winding number 1 mm out along the face normal > ½."""
+        v = self.vertices.detach()
+        tri = v[self.faces]
+        n = torch.nn.functional.normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), dim=-1)
+        probe = tri.mean(1) + BURIED_PROBE * n
+        return torch.from_numpy(self._query.contains(probe.numpy(), sign="winding"))
+
+    def _exposed_query(self) -> tuple[MeshQuery, torch.Tensor]:
+        if self._exposed is None:
+            keep = self.faces[~self.buried_faces()]
+            self._exposed = (MeshQuery(self.vertices.detach(), keep, winding_number=False), keep)
+        return self._exposed
 
     def push(self, points: torch.Tensor) -> torch.Tensor:
         """(N, 3) garment points → (N, 3) with the points within ``margin`` of the body (or
@@ -73,6 +91,39 @@ class BodyCollider:
         d = sign * ((points - p) ** 2).sum(-1).add(1e-12).sqrt()
         depth = torch.relu(self.margin - d) * found
         return points + depth[:, None] * n
+
+
+    def push_union(self, points: torch.Tensor, passes: int = 2) -> torch.Tensor:
+        """:meth:`push` against the body's union volume, with the inside test of the IR metric.
+
+        Where body parts overlap, the closest triangle of a point can be buried in another part,
+        and :meth:`push` moves the point out of one part into the other. Here the inside test is
+        the winding number of the whole body (what :func:`dig_models.metrics.interpenetration_ratio`
+        counts), and a point inside goes to ``margin`` out along the closest *exposed* face
+        (:meth:`buried_faces` left out), i.e. out of the union. Points outside within ``margin``
+        of an exposed face move out along it as in :meth:`push`. ``passes`` repeats it for the
+        few points a push leaves inside (a gap narrower than the margin).
+
+        Costs a winding-number query of every body face per :meth:`update` (~0.1 s for Anny),
+        so the fit applies it once, to the final meshes; differentiable w.r.t. the body vertices
+        (an inside point follows its exposed face) and, for outside points, w.r.t. ``points``."""
+        if self.vertices is None:
+            raise RuntimeError("BodyCollider.push_union before update(body vertices)")
+        if points.shape[0] == 0:
+            return points
+        query, faces = self._exposed_query()
+        x = points
+        for _ in range(max(1, passes)):
+            inside = torch.from_numpy(self._query.contains(x.detach(), sign="winding")).to(x.device)
+            q = query.closest(x.detach(), max_dist=self.max_distance)
+            found = torch.from_numpy(q.face >= 0).to(x.device)
+            tri = self.vertices[faces[torch.from_numpy(q.face).clamp_min(0)]]
+            p = (torch.from_numpy(q.bary).to(x)[..., None] * tri).sum(1)
+            n = torch.nn.functional.normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), dim=-1)
+            d = ((x - p) ** 2).sum(-1).add(1e-12).sqrt()
+            out = x + (torch.relu(self.margin - d) * found)[:, None] * n
+            x = torch.where((inside & found)[:, None], p + self.margin * n, out)
+        return x
 
 
 def push_out(points: torch.Tensor, body_vertices: torch.Tensor, body_faces: torch.Tensor,

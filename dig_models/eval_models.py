@@ -19,7 +19,9 @@ Tables (per garment class, each only when its weights exist):
 
 The deform and deform-sdf tables carry one row beyond the paper's, "ours + collision step":
 our draping followed by :mod:`dig_models.collision` (points inside the posed body pushed out),
-which is what ``dig fit`` uses by default; the "ours" rows are M_G alone.
+and "ours + union collision step": the same with :meth:`BodyCollider.push_union` (the
+winding-number inside test of IR, out through body faces not buried in another body part),
+which is what ``dig fit`` applies to the meshes it writes. The "ours" rows are M_G alone.
 
 Weights: the shipped (or ``--weights``) ``{class}_sdf`` / ``{class}_skinning`` files, ablation
 files from the run folders of ``dig train`` (``runs/sdf_CLASS_VARIANT``, ``runs/deform_CLASS_ablation``).
@@ -127,9 +129,10 @@ def _frames(seq: dict, split: str, max_frames: int):
 def _drape(method, body, points: torch.Tensor, fr: dict, b: int):
     """(V, 3) canonical points → (V, 3) on frame b, and the posed body (Vb, 3).
 
-    ``method``: ``'baseline'``, or (model, inputs, collision) with ``collision`` True to push
-    the draped points out of the body (:mod:`dig_models.collision`)."""
-    from dig_models.collision import push_out
+    ``method``: ``'baseline'``, or (model, inputs, collision) with ``collision`` None, or
+    ``'collision'`` / ``'union'`` to push the draped points out of the body
+    (:func:`dig_models.collision.push_out` / :meth:`BodyCollider.push_union`)."""
+    from dig_models.collision import BodyCollider, push_out
     from dig_models.skinning import closest_vertex_skinning
 
     betas, pose, transl = fr["betas"][b:b + 1], fr["pose"][b:b + 1], fr["transl"][b:b + 1]
@@ -140,17 +143,19 @@ def _drape(method, body, points: torch.Tensor, fr: dict, b: int):
         else:
             model, inputs, collision = method
             posed = model(body, inputs, betas, pose, body_out=bo)[0]
-            if collision:
+            if collision == "collision":
                 posed = push_out(posed, bo.vertices[0], body.faces)
+            elif collision == "union":
+                posed = BodyCollider(body.faces).update(bo.vertices[0]).push_union(posed)
     return posed.numpy(), bo.vertices[0].numpy()
 
 
 def _prepare(m, body, x: torch.Tensor, cache: dict):
-    """A method of the tables — ``'baseline'``, a model, or ``('collision', model)`` — ready for
-    :func:`_drape`; a model's per-point inputs are computed once per garment (``cache``)."""
+    """A method of the tables — ``'baseline'``, a model, or ``('collision' | 'union', model)`` —
+    ready for :func:`_drape`; a model's per-point inputs are computed once per garment (``cache``)."""
     if m == "baseline":
         return m
-    collision = isinstance(m, tuple)
+    collision = m[0] if isinstance(m, tuple) else None
     model = m[1] if collision else m
     if id(model) not in cache:
         with torch.no_grad():
@@ -159,6 +164,7 @@ def _prepare(m, body, x: torch.Tensor, cache: dict):
 
 
 COLLISION_ROW = "ours + collision step"
+UNION_ROW = "ours + union collision step"
 
 
 def deform_table(garment_class: str, seqs: list[dict], split: str, methods: dict, body, max_frames: int,
@@ -218,7 +224,7 @@ def deform_sdf_table(garment_class: str, data_dir: Path, weights: Path, runs: Pa
         sdf, latents, meta = load_sdf(path)
         ids = [g for g in meta["garment_ids"] if (data_dir / g / "DONE").is_file()]
         ids = ids[:max_garments] if max_garments else ids
-        rows = {"baseline": [], "ours": [], "collision": []}
+        rows = {"baseline": [], "ours": [], "collision": [], "union": []}
         for gid in tqdm(ids, desc=f"deform-sdf {garment_class} {variant}", disable=not progress, leave=False):
             v, f = _reconstruct(sdf, latents[meta["garment_ids"].index(gid)], garment_class, resolution)
             if len(f) == 0:
@@ -227,7 +233,8 @@ def deform_sdf_table(garment_class: str, data_dir: Path, weights: Path, runs: Pa
             x = torch.from_numpy(v)
             cache: dict = {}
             methods = {k: _prepare(m, body, x, cache) for k, m in
-                       (("baseline", "baseline"), ("ours", skinning), ("collision", ("collision", skinning)))}
+                       (("baseline", "baseline"), ("ours", skinning), ("collision", ("collision", skinning)),
+                        ("union", ("union", skinning)))}
             for b in range(len(fr["betas"])):
                 gt = fr["garment_vertices"][b].numpy()
                 for name, m in methods.items():
@@ -240,7 +247,8 @@ def deform_sdf_table(garment_class: str, data_dir: Path, weights: Path, runs: Pa
                                        "NC": normal_consistency(posed, f, gt, sd.template_faces, NC_SAMPLES),
                                        "IR": interpenetration_ratio(posed, f, bq)})
             del methods, cache
-        for name, label in (("baseline", "SMPLicit-style"), ("ours", "ours"), ("collision", COLLISION_ROW)):
+        for name, label in (("baseline", "SMPLicit-style"), ("ours", "ours"), ("collision", COLLISION_ROW),
+                            ("union", UNION_ROW)):
             if rows[name]:
                 out[f"{label} {tag}"] = {**_mean(rows[name]), "frames": len(rows[name]), "file": str(path)}
     return out
@@ -314,7 +322,8 @@ def evaluate(data_dir: Path, weights: Path, runs: Path, classes: list[str], body
             hard = train_sequences(data_dir, cls, "test_hard", need=())
         except FileNotFoundError as e:
             hard, tab["deform_hard_missing"] = [], str(e)
-        methods = {"SMPLicit-style (closest vertex)": "baseline", "ours": ours, COLLISION_ROW: ("collision", ours)}
+        methods = {"SMPLicit-style (closest vertex)": "baseline", "ours": ours, COLLISION_ROW: ("collision", ours),
+                   UNION_ROW: ("union", ours)}
         if easy and "deform_easy" in tables:
             tab["deform_easy"] = deform_table(cls, easy, "easy", methods, body, max_frames, progress, True)
         if hard and "deform_hard" in tables:

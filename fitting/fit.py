@@ -172,6 +172,10 @@ class FitConfig:
             than this (m) are pushed out to it (:mod:`dig_models.collision`), in every
             iteration of the garment stage and in the meshes written out; 0: off (M_G alone, as
             in the paper). (Default: 0.004)
+        collision_union: the meshes written out get the union-volume push instead
+            (:meth:`BodyCollider.push_union`: the inside test is the body's winding number, as
+            in the IR metric, and points leave through faces not buried in another body part);
+            once per fit, as it costs ~0.5 s per garment. (Default: True)
         lazy_sdf: evaluate the garment SDF only in the backward pass and only at vertices whose
             gradient is non-zero (:func:`lazy_surface`); False: at every vertex in the forward
             pass (:func:`dig_models.meshing.differentiable_surface`). (Default: True)
@@ -236,6 +240,7 @@ class FitConfig:
     w_interpenetration: float = 0.0
     interpenetration_margin: float = 0.005
     interpenetration_body_grad: bool = True
+    collision_union: bool = True
     body_free_under_garments: bool = True
     collision_margin: float = 0.004
     lazy_sdf: bool = True
@@ -637,7 +642,8 @@ class Fitter:
                           g.model.skinning.pose_displacement if g.model.skinning is not None else None)[0]
                 if self._collider is not None:
                     t = time.perf_counter()
-                    v = self._collider.push(v)
+                    v = (self._collider.push_union(v) if stage == "final" and self.config.collision_union
+                         else self._collider.push(v))
                     self.timing["collision"] += time.perf_counter() - t
                 posed[name] = v
                 meshes.append(MeshInput(self._to_camera(v), g.faces, LABEL_OF[name]))

@@ -46,3 +46,43 @@ def test_push_before_update_is_an_error():
     _, f = _sphere()
     with pytest.raises(RuntimeError, match="update"):
         BodyCollider(f).push(torch.zeros(3, 3))
+
+
+def _two_spheres(r=0.3, c=0.15):
+    """Two overlapping spheres in one mesh: the faces of each inside the other are buried."""
+    m = trimesh.creation.icosphere(subdivisions=5, radius=r)
+    v = np.concatenate([m.vertices - [c, 0, 0], m.vertices + [c, 0, 0]])
+    f = np.concatenate([m.faces, m.faces + len(m.vertices)])
+    return torch.tensor(v, dtype=torch.float32), torch.tensor(f, dtype=torch.long)
+
+
+def _union_radius(x, r_c=0.15):
+    """Distance of each point to the nearer sphere centre."""
+    a = (x - torch.tensor([-r_c, 0, 0])).norm(dim=-1)
+    b = (x - torch.tensor([r_c, 0, 0])).norm(dim=-1)
+    return torch.minimum(a, b)
+
+
+def test_buried_faces_are_the_ones_inside_the_other_sphere():
+    v, f = _two_spheres()
+    buried = BodyCollider(f).update(v).buried_faces()
+    centroid = v[f].mean(1)
+    other = torch.where(torch.arange(len(f)) < len(f) // 2, 1.0, -1.0) * 0.15   # the other sphere's centre x
+    truth = (centroid - torch.stack([other, 0 * other, 0 * other], -1)).norm(dim=-1) < 0.3
+    assert (buried == truth).float().mean() > 0.995
+    assert 0.1 < buried.float().mean() < 0.4
+
+
+def test_union_push_gets_points_out_of_overlapping_parts():
+    v, f = _two_spheres()
+    # points inside the union, many in the lens where the spheres overlap
+    x = torch.cat([0.25 * _directions(300, 2), 0.1 * _directions(100, 3) + torch.tensor([0.2, 0, 0])])
+    assert (_union_radius(x) < 0.3).all()
+    col = BodyCollider(f, 0.004).update(v)
+    # the one-part push leaves points of the lens inside the other sphere
+    assert (_union_radius(col.push(x)) < 0.299).float().mean() > 0.2
+    r = _union_radius(col.push_union(x))
+    assert r.min() > 0.3 and r.max() < 0.305
+    # the metric agrees: no pushed point is inside the body
+    from data.mesh_queries import MeshQuery
+    assert not MeshQuery(v, f).contains(col.push_union(x).numpy()).any()

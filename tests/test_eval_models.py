@@ -66,7 +66,8 @@ def test_eval_models_prints_every_table(setup, anny_body, capsys):
     assert abs(np.mean(list(full["CD_per_garment"].values())) - full["CD"]) < 1e-2 and "CD_per_garment" not in md
     assert t["deform_hard"]["ours"]["frames"] == 10 and t["deform_easy"]["ours"]["frames"] == 1
     assert set(t["deform_sdf"]) == {"SMPLicit-style w/o proc", "SMPLicit-style w/ proc", "ours w/o proc", "ours w/ proc",
-                                    "ours + collision step w/o proc", "ours + collision step w/ proc"}
+                                    "ours + collision step w/o proc", "ours + collision step w/ proc",
+                                    "ours + union collision step w/o proc", "ours + union collision step w/ proc"}
     assert len(t["order"]) == 2
     for table in ("deform_easy", "deform_hard"):
         gt = t[table].pop("simulation (ground truth)")
@@ -74,6 +75,7 @@ def test_eval_models_prints_every_table(setup, anny_body, capsys):
         for row in t[table].values():
             assert 0 <= row["IR"] <= 100 and 0 < row["NC"] <= 100 and row["ED"] > 0
         assert t[table]["ours + collision step"]["IR"] <= t[table]["ours"]["IR"]
+        assert t[table]["ours + union collision step"]["IR"] <= t[table]["ours + collision step"]["IR"]
     # known answer: the baseline reproduces the frames up to the ripple the dataset added
     hard = data / "test_hard_upper_001_tube"
     ed = _expected_baseline_ed(hard, anny_body, slice(0, 10))
