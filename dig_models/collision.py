@@ -17,6 +17,14 @@ triangle then does not get it out — TEST EASY IR 2.4 % with this sign, 3.1 % w
 winding number, and 3× faster); x' is then differentiable w.r.t. x and the body vertices
 spanning the triangle, so an image fit keeps its gradients: a pushed point moves with the
 body surface and the loss cannot pull it back in.
+
+:meth:`BodyCollider.push_union` is the step for the meshes a fit writes: it takes the IR
+metric's inside test (the winding number of the whole body) and leaves through the body faces
+that are not buried in another body part, so a point pressed between arm and torso ends
+outside both. Where parts overlap, a garment tube around one part must cross the other (a
+trouser leg around a thigh pressed into the other thigh), so faces bridging the overlap stay
+inside whatever the push does: that is the floor the simulated garments show too (IR of the
+simulation on its own body: TEST EASY 2.34 / 1.39 %, eval-synthetic 2.47 / 1.57 %).
 """
 from __future__ import annotations
 
@@ -25,6 +33,7 @@ import torch
 from data.mesh_queries import MeshQuery
 
 DEFAULT_MARGIN = 0.004  # metres: a face centroid between two pushed vertices stays outside on curved skin
+FACE_PUSH_DEPTH = 0.01  # metres: deeper face centroids are faces bridging overlapping parts; left alone
 BURIED_PROBE = 0.001    # metres: a body face is buried when this far out along its normal is inside the body
 
 
@@ -56,12 +65,17 @@ class BodyCollider:
 
     def buried_faces(self) -> torch.Tensor:
         """(F,) bool: body faces inside another part of the body (an arm pressed into the
-        torso, thighs into each other): the winding number 1 mm out along the face normal > ½."""
+        torso, thighs into each other), fully or in part: the winding number 1 mm out along the
+        vertex normal is above ½ at one of the face's vertices. (A face that the intersection
+        curve crosses counts as buried: its exposed part is a crease, where a push along the
+        face normal lands in the other part.)"""
         v = self.vertices.detach()
         tri = v[self.faces]
-        n = torch.nn.functional.normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), dim=-1)
-        probe = tri.mean(1) + BURIED_PROBE * n
-        return torch.from_numpy(self._query.contains(probe.numpy(), sign="winding"))
+        fn = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])   # area-weighted
+        vn = torch.zeros_like(v).index_add(0, self.faces.reshape(-1), fn.repeat_interleave(3, 0))
+        probe = v + BURIED_PROBE * torch.nn.functional.normalize(vn, dim=-1)
+        inside = torch.from_numpy(self._query.contains(probe.numpy(), sign="winding"))
+        return inside[self.faces].any(1)
 
     def _exposed_query(self) -> tuple[MeshQuery, torch.Tensor]:
         if self._exposed is None:
@@ -93,7 +107,7 @@ class BodyCollider:
         return points + depth[:, None] * n
 
 
-    def push_union(self, points: torch.Tensor, passes: int = 2) -> torch.Tensor:
+    def push_union(self, points: torch.Tensor, passes: int = 2, faces: torch.Tensor | None = None) -> torch.Tensor:
         """:meth:`push` against the body's union volume, with the inside test of the IR metric.
 
         Where body parts overlap, the closest triangle of a point can be buried in another part,
@@ -104,26 +118,64 @@ class BodyCollider:
         of an exposed face move out along it as in :meth:`push`. ``passes`` repeats it for the
         few points a push leaves inside (a gap narrower than the margin).
 
-        Costs a winding-number query of every body face per :meth:`update` (~0.1 s for Anny),
-        so the fit applies it once, to the final meshes; differentiable w.r.t. the body vertices
-        (an inside point follows its exposed face) and, for outside points, w.r.t. ``points``."""
+        ``faces``: the points' (F, 3) triangles. IR counts a face by its centroid, and a long
+        edge over curved skin can have both ends outside and its middle inside (0.16 % of a
+        t-shirt's area on one eval-synthetic item, centroids ≤ 5 mm deep, edges ~28 mm); then
+        ``passes`` more rounds move the vertices of faces whose centroid is inside by the mean of
+        their faces' centroid pushes.
+
+        Costs winding-number queries of every body vertex per :meth:`update` and of every
+        point (and face centroid) per pass: ~0.3 s + ~1 s per garment of ~25k vertices on the
+        2-core machine, so the fit applies it once, to the meshes it writes. Differentiable
+        w.r.t. the body vertices (an inside point follows its exposed face) and, for outside
+        points, w.r.t. ``points``."""
         if self.vertices is None:
             raise RuntimeError("BodyCollider.push_union before update(body vertices)")
         if points.shape[0] == 0:
             return points
-        query, faces = self._exposed_query()
+        query, exposed = self._exposed_query()
         x = points
         for _ in range(max(1, passes)):
             inside = torch.from_numpy(self._query.contains(x.detach(), sign="winding")).to(x.device)
             q = query.closest(x.detach(), max_dist=self.max_distance)
             found = torch.from_numpy(q.face >= 0).to(x.device)
-            tri = self.vertices[faces[torch.from_numpy(q.face).clamp_min(0)]]
+            tri = self.vertices[exposed[torch.from_numpy(q.face).clamp_min(0)]]
             p = (torch.from_numpy(q.bary).to(x)[..., None] * tri).sum(1)
             n = torch.nn.functional.normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), dim=-1)
             d = ((x - p) ** 2).sum(-1).add(1e-12).sqrt()
             out = x + (torch.relu(self.margin - d) * found)[:, None] * n
-            x = torch.where((inside & found)[:, None], p + self.margin * n, out)
+            x = torch.where((inside & found)[:, None], p + self.margin * _exit_direction(x, p, n), out)
+        if faces is None:
+            return x
+        faces = torch.as_tensor(faces, dtype=torch.long, device=x.device)
+        for _ in range(max(1, passes)):
+            c = x[faces].mean(1)
+            bad = torch.from_numpy(self._query.contains(c.detach(), sign="winding")).to(x.device)
+            if not bool(bad.any()):
+                break
+            fb, cb = faces[bad], c[bad]
+            q = query.closest(cb.detach(), max_dist=FACE_PUSH_DEPTH)
+            ok = torch.from_numpy(q.face >= 0).to(x.device)
+            if not bool(ok.any()):
+                break
+            tri = self.vertices[exposed[torch.from_numpy(q.face).clamp_min(0)]]
+            p = (torch.from_numpy(q.bary).to(x)[..., None] * tri).sum(1)
+            n = torch.nn.functional.normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), dim=-1)
+            shift = ((p + self.margin * _exit_direction(cb, p, n) - cb) * ok[:, None]).repeat_interleave(3, 0)
+            total = torch.zeros_like(x).index_add(0, fb.reshape(-1), shift)
+            count = torch.zeros(len(x), device=x.device).index_add(0, fb.reshape(-1), torch.ones(len(shift), device=x.device))
+            x = x + total / count.clamp_min(1)[:, None]
         return x
+
+
+def _exit_direction(x: torch.Tensor, p: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+    """Unit direction from an inside point x through its closest exposed surface point p.
+
+    Under a face it is the face normal n; where the closest exposed point is on the crease
+    between two overlapping parts (thighs pressed together) n leads into the other part, and
+    the direction x → p leads out into the groove. The 1 mm bias along n decides for points
+    at the surface."""
+    return torch.nn.functional.normalize(p - x + 1e-3 * n, dim=-1)
 
 
 def push_out(points: torch.Tensor, body_vertices: torch.Tensor, body_faces: torch.Tensor,

@@ -126,8 +126,9 @@ def _frames(seq: dict, split: str, max_frames: int):
     return sd, fr
 
 
-def _drape(method, body, points: torch.Tensor, fr: dict, b: int):
-    """(V, 3) canonical points → (V, 3) on frame b, and the posed body (Vb, 3).
+def _drape(method, body, points: torch.Tensor, fr: dict, b: int, faces=None):
+    """(V, 3) canonical points → (V, 3) on frame b, and the posed body (Vb, 3); ``faces`` (the
+    points' triangles) lets the union collision step lift faces dipping into the body.
 
     ``method``: ``'baseline'``, or (model, inputs, collision) with ``collision`` None, or
     ``'collision'`` / ``'union'`` to push the draped points out of the body
@@ -146,7 +147,7 @@ def _drape(method, body, points: torch.Tensor, fr: dict, b: int):
             if collision == "collision":
                 posed = push_out(posed, bo.vertices[0], body.faces)
             elif collision == "union":
-                posed = BodyCollider(body.faces).update(bo.vertices[0]).push_union(posed)
+                posed = BodyCollider(body.faces).update(bo.vertices[0]).push_union(posed, faces=faces)
     return posed.numpy(), bo.vertices[0].numpy()
 
 
@@ -187,7 +188,7 @@ def deform_table(garment_class: str, seqs: list[dict], split: str, methods: dict
         for b in range(len(fr["betas"])):
             gt = fr["garment_vertices"][b].numpy()
             for name, m in prepared.items():
-                posed, bv = _drape(m, body, x, fr, b)
+                posed, bv = _drape(m, body, x, fr, b, torch.from_numpy(np.asarray(faces, np.int64)))
                 if bq is None:
                     bq = MeshQuery(bv, body.faces.numpy())
                 else:
@@ -238,7 +239,7 @@ def deform_sdf_table(garment_class: str, data_dir: Path, weights: Path, runs: Pa
             for b in range(len(fr["betas"])):
                 gt = fr["garment_vertices"][b].numpy()
                 for name, m in methods.items():
-                    posed, bv = _drape(m, body, x, fr, b)
+                    posed, bv = _drape(m, body, x, fr, b, torch.from_numpy(np.asarray(f, np.int64)))
                     if bq is None:
                         bq = MeshQuery(bv, body.faces.numpy())
                     else:

@@ -146,6 +146,12 @@ class FitConfig:
             scale shrinking from 0.2 to 0.02 over the global and body stages, gave mean IoU
             0.892 against 0.894, and neither freed the leg that item 008 crosses over the other
             (knee / ankle 44 / 56 px off either way). (Default: 0.02)
+        keypoint_sigma_start: > 0: the robustifier's scale starts at this fraction of the
+            diagonal and shrinks geometrically to ``keypoint_sigma`` over the ``global`` and
+            ``body`` stages. The term is ρ_σ(d) / keypoint_sigma² with ρ_σ(d) = σ²d² / (d² + σ²),
+            so with a wide σ a far keypoint pulls like a quadratic of the final weight instead of
+            saturating (session 10 tried a schedule that divided by the current σ², which made
+            the term weaker at the start, and measured no gain). 0: off. (Default: 0.0)
         garment_lr_final: the step sizes of the garment stage follow a half cosine from their
             value to this fraction of it at the stage's last iteration; 1: constant. The last
             iterate of constant steps sits wherever the render noise and the coarse-to-fine switch
@@ -222,6 +228,7 @@ class FitConfig:
     w_silhouette: float = 1.0
     w_keypoints: float = 1.0
     keypoint_sigma: float = 0.02
+    keypoint_sigma_start: float = 0.0
     w_pose_prior: float = 0.02
     w_shape_prior: float = 0.01
     w_latent: float = 0.05
@@ -453,6 +460,7 @@ class Fitter:
             self._kp_index = torch.tensor([body.joint_index(j) for j in keypoints.joints])
             self._kp_xy = torch.as_tensor(keypoints.xy, dtype=torch.float32)
             self._kp_conf = torch.as_tensor(keypoints.confidence, dtype=torch.float32)
+        self._kp_sigma = config.keypoint_sigma
 
     def _level(self, w: int, h: int, spp: int, device: str):
         """(camera, renderer, target) at w × h pixels; the full-resolution target is area-averaged."""
@@ -642,7 +650,7 @@ class Fitter:
                           g.model.skinning.pose_displacement if g.model.skinning is not None else None)[0]
                 if self._collider is not None:
                     t = time.perf_counter()
-                    v = (self._collider.push_union(v) if stage == "final" and self.config.collision_union
+                    v = (self._collider.push_union(v, faces=g.faces) if stage == "final" and self.config.collision_union
                          else self._collider.push(v))
                     self.timing["collision"] += time.perf_counter() - t
                 posed[name] = v
@@ -714,8 +722,9 @@ class Fitter:
             j = self._to_camera(out.joints[0, self._kp_index])
             uv = self.camera.project(j)
             d2 = ((uv - self._kp_xy) ** 2).sum(-1) / (self.camera.width ** 2 + self.camera.height ** 2)
-            sigma2 = c.keypoint_sigma ** 2  # Geman-McClure: robust to wrong detections
-            terms["keypoints"] = c.w_keypoints * (self._kp_conf * d2 * sigma2 / (d2 + sigma2)).sum() / sigma2 / len(d2)
+            sigma2 = self._kp_sigma ** 2  # Geman-McClure: robust to wrong detections
+            terms["keypoints"] = (c.w_keypoints * (self._kp_conf * d2 * sigma2 / (d2 + sigma2)).sum()
+                                  / c.keypoint_sigma ** 2 / len(d2))
         if self.pose_prior is not None and stage != "global":
             terms["pose_prior"] = c.w_pose_prior * self.pose_prior.energy(p.pose).mean()
         if self.shape_prior is not None and stage != "global":
@@ -781,6 +790,7 @@ class Fitter:
             opt = self._optimizer(stage)
             base_lrs = [grp["lr"] for grp in opt.param_groups]
             for i in range(n):
+                self._kp_sigma = _keypoint_sigma_schedule(c, stage, i, *c.stage_iters(bool(self.garments))[:2])
                 final = {"garments": c.garment_lr_final, "body": c.body_lr_final}.get(stage, 1.0)
                 if final != 1.0:
                     for grp, lr in zip(opt.param_groups, base_lrs):
@@ -840,6 +850,13 @@ class Fitter:
                          fitted_camera, masks, self.target, ious, self.history, dict(self.seconds), ir,
                          {k: {"losses": [x if math.isfinite(x) else None for x in v], "chosen": int(np.argmin(v)),
                               "candidates": self.latent_candidate_names[k]} for k, v in self.latent_scores.items()})
+
+
+def _keypoint_sigma_schedule(c: "FitConfig", stage: str, i: int, n_global: int, n_body: int) -> float:
+    if c.keypoint_sigma_start <= 0 or stage not in ("global", "body"):
+        return c.keypoint_sigma
+    t = (i if stage == "global" else n_global + i) / max(1, n_global + n_body - 1)
+    return c.keypoint_sigma_start * (c.keypoint_sigma / c.keypoint_sigma_start) ** t
 
 
 def cosine_factor(i: int, n: int, final: float) -> float:

@@ -66,9 +66,10 @@ def _union_radius(x, r_c=0.15):
 def test_buried_faces_are_the_ones_inside_the_other_sphere():
     v, f = _two_spheres()
     buried = BodyCollider(f).update(v).buried_faces()
-    centroid = v[f].mean(1)
     other = torch.where(torch.arange(len(f)) < len(f) // 2, 1.0, -1.0) * 0.15   # the other sphere's centre x
-    truth = (centroid - torch.stack([other, 0 * other, 0 * other], -1)).norm(dim=-1) < 0.3
+    centre = torch.stack([other, 0 * other, 0 * other], -1)
+    # a face is buried when one of its corners (1 mm out) is inside the other sphere
+    truth = ((v[f] * (1 + 0.001 / 0.3) - centre[:, None]).norm(dim=-1) < 0.3).any(1)
     assert (buried == truth).float().mean() > 0.995
     assert 0.1 < buried.float().mean() < 0.4
 
@@ -86,3 +87,17 @@ def test_union_push_gets_points_out_of_overlapping_parts():
     # the metric agrees: no pushed point is inside the body
     from data.mesh_queries import MeshQuery
     assert not MeshQuery(v, f).contains(col.push_union(x).numpy()).any()
+
+
+def test_union_push_with_faces_lifts_a_long_face_dipping_into_the_body():
+    v, f = _sphere(0.3)
+    # an equilateral triangle whose corners are 5 mm outside; its centroid is 1.7 mm inside
+    a = np.deg2rad(12.0)
+    corners = [[np.sin(a) * np.cos(t), np.sin(a) * np.sin(t), np.cos(a)] for t in (0, 2 * np.pi / 3, 4 * np.pi / 3)]
+    x = 0.305 * torch.tensor(corners, dtype=torch.float32)
+    tri = torch.tensor([[0, 1, 2]])
+    assert x.mean(0).norm() < 0.299
+    col = BodyCollider(f, 0.004).update(v)
+    assert torch.equal(col.push_union(x), x)            # no vertex is inside or within the margin
+    y = col.push_union(x, faces=tri)
+    assert y.mean(0).norm() > 0.3 and (y - x).norm(dim=-1).max() < 0.01

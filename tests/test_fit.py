@@ -275,3 +275,17 @@ def test_cosine_factor_and_config_overrides():
     with pytest.raises(ValueError, match="iters takes a int"):
         config_overrides(["iters=abc"])
 
+
+
+def test_keypoint_sigma_schedule():
+    from fitting.fit import FitConfig, _keypoint_sigma_schedule
+
+    off = FitConfig(keypoint_sigma=0.03)
+    assert _keypoint_sigma_schedule(off, "global", 0, 30, 52) == 0.03
+    c = FitConfig(keypoint_sigma=0.02, keypoint_sigma_start=0.2)
+    s = [_keypoint_sigma_schedule(c, "global", i, 30, 52) for i in range(30)]
+    s += [_keypoint_sigma_schedule(c, "body", i, 30, 52) for i in range(52)]
+    assert s[0] == pytest.approx(0.2) and s[-1] == pytest.approx(0.02)
+    assert all(a > b for a, b in zip(s, s[1:]))
+    assert s[40] == pytest.approx(0.2 * 0.1 ** (40 / 81))      # geometric over both stages
+    assert _keypoint_sigma_schedule(c, "garments", 0, 30, 52) == 0.02
