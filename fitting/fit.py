@@ -89,7 +89,10 @@ garment is a ~2 cm shell (|f| − ε) whose inner sheet lies inside wherever the
 within ~2 cm of the skin. So the garment stage drapes and then applies the collision step
 (:mod:`dig_models.collision`, ``collision_margin``): every garment vertex inside the fitted
 body or within 4 mm of it is pushed out along the closest body triangle's normal,
-differentiably, in every iteration and in the meshes written out. On the shipped example
+differentiably, in every iteration; the meshes written out get the union-volume version
+(``collision_union``, :meth:`BodyCollider.push_union`: the IR metric's winding-number inside
+test, out through body faces not buried in another part, plus a pass lifting long faces whose
+centroid dips into the skin). On the shipped example
 (a held-out t-shirt, session-3 weights) IR upper is 0.09 % with it and 37.3 % without it,
 with upper/lower IoUs within 0.01 but body IoU 0.645 against 0.727 (one pair of loaded
 runs: the pushed sleeves cover more of the arms), for 1–2 s per fit (0.9 s on an idle
@@ -151,7 +154,10 @@ class FitConfig:
             ``body`` stages. The term is ρ_σ(d) / keypoint_sigma² with ρ_σ(d) = σ²d² / (d² + σ²),
             so with a wide σ a far keypoint pulls like a quadratic of the final weight instead of
             saturating (session 10 tried a schedule that divided by the current σ², which made
-            the term weaker at the start, and measured no gain). 0: off. (Default: 0.0)
+            the term weaker at the start, and measured no gain). On ``dig eval-synthetic --n 20
+            --variants ours`` (session 11, beside a run with 0 in the same session) 0.1 frees the
+            leg of item 008 (body IoU 0.657 → 0.943); see fitting/eval_synthetic.py for the
+            table. 0: off. (Default: 0.1)
         garment_lr_final: the step sizes of the garment stage follow a half cosine from their
             value to this fraction of it at the stage's last iteration; 1: constant. The last
             iterate of constant steps sits wherever the render noise and the coarse-to-fine switch
@@ -228,7 +234,7 @@ class FitConfig:
     w_silhouette: float = 1.0
     w_keypoints: float = 1.0
     keypoint_sigma: float = 0.02
-    keypoint_sigma_start: float = 0.0
+    keypoint_sigma_start: float = 0.1
     w_pose_prior: float = 0.02
     w_shape_prior: float = 0.01
     w_latent: float = 0.05

@@ -280,7 +280,7 @@ def test_cosine_factor_and_config_overrides():
 def test_keypoint_sigma_schedule():
     from fitting.fit import FitConfig, _keypoint_sigma_schedule
 
-    off = FitConfig(keypoint_sigma=0.03)
+    off = FitConfig(keypoint_sigma=0.03, keypoint_sigma_start=0.0)
     assert _keypoint_sigma_schedule(off, "global", 0, 30, 52) == 0.03
     c = FitConfig(keypoint_sigma=0.02, keypoint_sigma_start=0.2)
     s = [_keypoint_sigma_schedule(c, "global", i, 30, 52) for i in range(30)]
