@@ -24,7 +24,13 @@ that are not buried in another body part, so a point pressed between arm and tor
 outside both. Where parts overlap, a garment tube around one part must cross the other (a
 trouser leg around a thigh pressed into the other thigh), so faces bridging the overlap stay
 inside whatever the push does: that is the floor the simulated garments show too (IR of the
-simulation on its own body: TEST EASY 2.34 / 1.39 %, eval-synthetic 2.47 / 1.57 %).
+simulation on its own body: TEST EASY 2.29 / 0.91 %, eval-synthetic 2.52 / 1.66 %, session 11).
+Measured with the shipped weights (session 11, ``dig eval models --tables deform_easy,deform_hard
+--max-frames 4 --max-garments 12``; upper / lower IR %, one push → union push): TEST EASY (12
+train garments × 4 frames) 1.43 → 1.05 / 0.51 → 0.38, TEST HARD (8 × 4) 0.94 → 0.67 / 0.65 →
+0.39, ED within 0.1 mm. On ``dig eval-synthetic --n 20`` the GT-body fits' IR went 1.26 / 1.26 →
+0.65 / 0.70 %. The face pass is worth ~0.1 % (TEST EASY upper 1.16 without it); lifting deeper
+centroids too (3 cm instead of 1 cm) gave 1.21 %: those are faces bridging an overlap.
 """
 from __future__ import annotations
 
@@ -135,20 +141,31 @@ class BodyCollider:
             return points
         query, exposed = self._exposed_query()
         x = points
+        todo = torch.arange(len(x), device=x.device)   # a later pass revisits only the points moved
         for _ in range(max(1, passes)):
-            inside = torch.from_numpy(self._query.contains(x.detach(), sign="winding")).to(x.device)
-            q = query.closest(x.detach(), max_dist=self.max_distance)
+            xs = x[todo]
+            inside = torch.from_numpy(self._query.contains(xs.detach(), sign="winding")).to(x.device)
+            q = query.closest(xs.detach(), max_dist=self.max_distance)
             found = torch.from_numpy(q.face >= 0).to(x.device)
             tri = self.vertices[exposed[torch.from_numpy(q.face).clamp_min(0)]]
             p = (torch.from_numpy(q.bary).to(x)[..., None] * tri).sum(1)
             n = torch.nn.functional.normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), dim=-1)
-            d = ((x - p) ** 2).sum(-1).add(1e-12).sqrt()
-            out = x + (torch.relu(self.margin - d) * found)[:, None] * n
-            x = torch.where((inside & found)[:, None], p + self.margin * _exit_direction(x, p, n), out)
+            d = ((xs - p) ** 2).sum(-1).add(1e-12).sqrt()
+            out = xs + (torch.relu(self.margin - d) * found)[:, None] * n
+            moved = found & (inside | (d < self.margin))
+            x = x.index_copy(0, todo, torch.where((inside & found)[:, None], p + self.margin * _exit_direction(xs, p, n), out))
+            todo = todo[moved]
+            if len(todo) == 0:
+                break
         if faces is None:
             return x
         faces = torch.as_tensor(faces, dtype=torch.long, device=x.device)
+        # only faces near the body can have a centroid inside it
+        near = self._query.closest(x.detach(), max_dist=FACE_PUSH_DEPTH).face >= 0
+        faces = faces[torch.from_numpy(near).to(x.device)[faces].any(1)]
         for _ in range(max(1, passes)):
+            if len(faces) == 0:
+                break
             c = x[faces].mean(1)
             bad = torch.from_numpy(self._query.contains(c.detach(), sign="winding")).to(x.device)
             if not bool(bad.any()):

@@ -17,23 +17,29 @@ the garment inside the fitted body, body MVE (mm) and the per-class IoU. The ``t
 the IR of the simulated garment on its own body: where the body overlaps itself (thighs pressed
 together) the simulated cloth is inside the other part too, and a fit's IR is read against it.
 
-Figures (session 10, shipped weights, ``dig eval-synthetic --n 20 --out out/eval_s10_final``, 10 upper
-and 10 lower items, 2-core CPU, one fit at a time):
+Figures (session 11, shipped weights, ``dig eval-synthetic --n 20 --out out/eval_s11_ks01``
+with the session-11 defaults, 10 upper and 10 lower items, 2-core CPU, two to three jobs at a
+time, so s / fit is ~2× an idle machine's; the baseline rows are session 10's, which this
+session's changes do not touch):
 
 | method / garment | CD (×10⁻⁴) | NC (%) | IR (%) | centred body MVE (mm) | mean IoU | s / fit |
 |---|---|---|---|---|---|---|
-| ours / upper | 605.5 | 70.8 | 1.05 | 73.0 | 0.892 | 32.5 |
-| ours / lower | 187.0 | 69.5 | 1.10 | 49.7 | 0.905 | 32.1 |
-| ours, GT body / upper | 5.45 | 85.6 | 1.26 | – | 0.901 | 42.0 |
-| ours, GT body / lower | 5.37 | 84.3 | 1.26 | – | 0.919 | 41.0 |
-| baseline / upper | 8.74 | 83.2 | 4.38 | – | 0.888 | 37.9 |
-| baseline / lower | 8.39 | 83.1 | 5.69 | – | 0.882 | 36.8 |
-| simulation / upper, lower | – | – | 2.47, 1.57 | – | – | – |
+| ours / upper | 621.6 | 73.2 | 0.52 | 55.6 | 0.911 | 102.6 |
+| ours / lower | 167.1 | 72.4 | 0.50 | 49.0 | 0.900 | 95.9 |
+| ours, GT body / upper | 5.26 | 85.8 | 0.65 | – | 0.901 | 65.1 |
+| ours, GT body / lower | 5.23 | 84.4 | 0.70 | – | 0.917 | 63.5 |
+| baseline / upper (session 10) | 8.74 | 83.2 | 4.38 | – | 0.888 | 37.9 |
+| baseline / lower (session 10) | 8.39 | 83.1 | 5.69 | – | 0.882 | 36.8 |
+| simulation / upper, lower | – | – | 2.52, 1.66 | – | – | – |
 
-The perturbed initialisation's centred MVE is 175.1 mm (−65 % after the fit). ``ours``' CD is
-taken in the camera frame and is dominated by the body's depth, which one view does not fix (the
-uncentred MVE is 171 / 130 mm); the GT-body rows measure the garment. Mean IoU is the mean of
-the body's and the garment's.
+The perturbed initialisation's centred MVE is 175.1 mm (−68 % / −72 % after the fit). Against
+session 10 (0.892 / 0.905 mean IoU, IR 1.05 / 1.10, GT body IR 1.26 / 1.26): the meshes written
+are pushed out of the body's union volume (``FitConfig.collision_union``), and the keypoint
+term starts wide (``keypoint_sigma_start`` 0.1; the same session with 0: ours mean IoU
+0.895 / 0.905, centred MVE 74.2 / 50.9 mm, out/eval_s11_default). ``ours``' CD is taken in the
+camera frame and is dominated by the body's depth, which one view does not fix (the uncentred
+MVE is 152 / 125 mm); the GT-body rows measure the garment. Mean IoU is the mean of the body's
+and the garment's.
 
 Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks
