@@ -31,12 +31,12 @@ iterations, this project's 2-core CPU machine while other jobs ran on it; second
 ±25 % with that load, and IoUs by ±0.05 between runs because drjit's scatter-add order is not
 deterministic):
 
-| | before | after (loaded) | session 3, idle | session 6, idle | session 8, idle | session 10, idle |
-|---|---|---|---|---|---|---|
-| total | 370 s | 61–77 s | 53.2 s | 46.6 s | 60.3 s | 51.2 s |
-| global / body / garments stages | 16 / 29 / 314 | 6–7 / 6–13 / 42–46 | 4.4 / 7.1 / 35.7 | 3.4 / 6.2 / 32.6 | 4.5 / 8.2 / 41.3 | 4.0 / 8.5 / 34.9 |
-| marching cubes / skinning MLPs / SDF | 61 / 38 / 33 | 9–10 / 11–15 / 0.6–0.8 | 8.2 / 8.9 / 0.6 | 8.1 / 6.2 / 2.4 | 11.0 / 8.0 / 3.0 | 7.9 / 4.5 / 2.6 |
-| render / backward / collision step | 32 / 154 / – | 10–14 / 23–30 / – | 7.2 / 18.5 / 0.9 | 6.6 / 15.2 / 0.8 | 8.4 / 18.8 / 1.0 | 7.6 / 19.0 / 0.9 |
+| | before | after (loaded) | session 3, idle | session 6, idle | session 8, idle | session 10, idle | session 11, idle |
+|---|---|---|---|---|---|---|---|
+| total | 370 s | 61–77 s | 53.2 s | 46.6 s | 60.3 s | 51.2 s | 67.3 s |
+| global / body / garments stages | 16 / 29 / 314 | 6–7 / 6–13 / 42–46 | 4.4 / 7.1 / 35.7 | 3.4 / 6.2 / 32.6 | 4.5 / 8.2 / 41.3 | 4.0 / 8.5 / 34.9 | 5.0 / 9.3 / 46.0 |
+| marching cubes / skinning MLPs / SDF | 61 / 38 / 33 | 9–10 / 11–15 / 0.6–0.8 | 8.2 / 8.9 / 0.6 | 8.1 / 6.2 / 2.4 | 11.0 / 8.0 / 3.0 | 7.9 / 4.5 / 2.6 | 11.6 / 5.3 / 3.6 |
+| render / backward / collision step | 32 / 154 / – | 10–14 / 23–30 / – | 7.2 / 18.5 / 0.9 | 6.6 / 15.2 / 0.8 | 8.4 / 18.8 / 1.0 | 7.6 / 19.0 / 0.9 | 9.0 / 24.7 / 1.7 |
 
 (The idle columns are ``benchmarks/fit.py --repeats 3``, median, on the example remade in
 session 3 with nothing else running; the closest-vertex baseline took 60.3 s, 46.2 s, 64.6 s
@@ -48,7 +48,10 @@ the fit's. Session 10 flushes denormals (``flush_denormals``); after it decayed 
 step sizes (``garment_lr_final`` 0.1) the fit took 47.5 s (IoU body / upper / lower 0.81 / 0.83 / 0.95,
 against 0.77 / 0.83 / 0.95 before). In the same session, with
 ``--set flush_denormals=False`` the fit took 56.6 s (skinning MLPs 5.8 s, marching cubes
-8.9 s). The ghost-free session-4 SDFs give smaller shells, the likely reason for the faster
+8.9 s). Session 11 ran on a slower machine: session 10's code (commit c71b58a) took 64.4 s there
+(47.5 s on session 10's), the closest-vertex baseline 61.7 s (46.7 s); its own column adds the
+union-volume collision step on the written meshes (collision 1.0 → 1.7 s) and the wide keypoint
+start (no cost). The ghost-free session-4 SDFs give smaller shells, the likely reason for the faster
 extractions. Session 5 adds the latent search, 3.1–3.3 s, whose marching cubes and renders
 are in those rows too. Session 6's surface tracking evaluates f at every garment vertex in the
 forward pass: SDF 0.4 → 2.4 s.)
