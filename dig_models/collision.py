@@ -40,7 +40,7 @@ from data.mesh_queries import MeshQuery
 
 DEFAULT_MARGIN = 0.004  # metres: a face centroid between two pushed vertices stays outside on curved skin
 FACE_PUSH_DEPTH = 0.01  # metres: deeper face centroids are faces bridging overlapping parts; left alone
-BURIED_PROBE = 0.001    # metres: a body face is buried when this far out along its normal is inside the body
+BURIED_PROBE = 0.001    # metres: a body face is buried when this far out along a vertex normal is inside the body
 
 
 class BodyCollider:
@@ -130,9 +130,9 @@ class BodyCollider:
         ``passes`` more rounds move the vertices of faces whose centroid is inside by the mean of
         their faces' centroid pushes.
 
-        Costs winding-number queries of every body vertex per :meth:`update` and of every
-        point (and face centroid) per pass: ~0.3 s + ~1 s per garment of ~25k vertices on the
-        2-core machine, so the fit applies it once, to the meshes it writes. Differentiable
+        Costs winding-number queries of every body vertex per :meth:`update` and of the points
+        (and the centroids of faces near the body) per pass: 0.17 s + 0.3–0.45 s per garment of
+        ~25k vertices on the 2-core machine, so the fit applies it once, to the meshes it writes. Differentiable
         w.r.t. the body vertices (an inside point follows its exposed face) and, for outside
         points, w.r.t. ``points``."""
         if self.vertices is None:

@@ -190,7 +190,8 @@ class FitConfig:
         collision_union: the meshes written out get the union-volume push instead
             (:meth:`BodyCollider.push_union`: the inside test is the body's winding number, as
             in the IR metric, and points leave through faces not buried in another body part);
-            once per fit, as it costs ~0.5 s per garment. (Default: True)
+            once per fit, as it costs ~0.35 s per garment (``benchmarks/fit.py``: collision
+            1.0 → 1.7 s). (Default: True)
         lazy_sdf: evaluate the garment SDF only in the backward pass and only at vertices whose
             gradient is non-zero (:func:`lazy_surface`); False: at every vertex in the forward
             pass (:func:`dig_models.meshing.differentiable_surface`). (Default: True)
@@ -862,6 +863,7 @@ class Fitter:
 
 
 def _keypoint_sigma_schedule(c: "FitConfig", stage: str, i: int, n_global: int, n_body: int) -> float:
+    """The keypoint robustifier's scale at iteration ``i`` of ``stage`` (see ``keypoint_sigma_start``)."""
     if c.keypoint_sigma_start <= 0 or stage not in ("global", "body"):
         return c.keypoint_sigma
     t = (i if stage == "global" else n_global + i) / max(1, n_global + n_body - 1)
