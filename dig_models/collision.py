@@ -89,6 +89,14 @@ class BodyCollider:
             self._exposed = (MeshQuery(self.vertices.detach(), keep, winding_number=False), keep)
         return self._exposed
 
+    def _surface_point(self, faces: torch.Tensor, q, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The closest points of a query and their triangles' unit normals, (N, 3) each, as
+        functions of the body vertices (``faces``: the triangles the query was built on)."""
+        tri = self.vertices[faces[torch.from_numpy(q.face).clamp_min(0).to(like.device)]]   # (N, 3, 3)
+        p = (torch.from_numpy(q.bary).to(like)[..., None] * tri).sum(1)
+        n = torch.nn.functional.normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), dim=-1)
+        return p, n
+
     def push(self, points: torch.Tensor) -> torch.Tensor:
         """(N, 3) garment points → (N, 3) with the points within ``margin`` of the body (or
         inside it) moved out along the closest triangle's normal to ``margin``.
@@ -102,11 +110,7 @@ class BodyCollider:
             return points
         q = self._query.closest(points.detach(), max_dist=self.max_distance, sign="normal")
         found = torch.from_numpy(q.face >= 0).to(points.device)
-        face = torch.from_numpy(q.face).clamp_min(0).to(points.device)
-        tri = self.vertices[self.faces[face]]                                   # (N, 3, 3)
-        bary = torch.from_numpy(q.bary).to(points)
-        p = (bary[..., None] * tri).sum(1)
-        n = torch.nn.functional.normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), dim=-1)
+        p, n = self._surface_point(self.faces, q, points)
         sign = torch.from_numpy(q.sign).to(points)
         d = sign * ((points - p) ** 2).sum(-1).add(1e-12).sqrt()
         depth = torch.relu(self.margin - d) * found
@@ -147,9 +151,7 @@ class BodyCollider:
             inside = torch.from_numpy(self._query.contains(xs.detach(), sign="winding")).to(x.device)
             q = query.closest(xs.detach(), max_dist=self.max_distance)
             found = torch.from_numpy(q.face >= 0).to(x.device)
-            tri = self.vertices[exposed[torch.from_numpy(q.face).clamp_min(0)]]
-            p = (torch.from_numpy(q.bary).to(x)[..., None] * tri).sum(1)
-            n = torch.nn.functional.normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), dim=-1)
+            p, n = self._surface_point(exposed, q, x)
             d = ((xs - p) ** 2).sum(-1).add(1e-12).sqrt()
             out = xs + (torch.relu(self.margin - d) * found)[:, None] * n
             moved = found & (inside | (d < self.margin))
@@ -175,9 +177,7 @@ class BodyCollider:
             ok = torch.from_numpy(q.face >= 0).to(x.device)
             if not bool(ok.any()):
                 break
-            tri = self.vertices[exposed[torch.from_numpy(q.face).clamp_min(0)]]
-            p = (torch.from_numpy(q.bary).to(x)[..., None] * tri).sum(1)
-            n = torch.nn.functional.normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), dim=-1)
+            p, n = self._surface_point(exposed, q, x)
             shift = ((p + self.margin * _exit_direction(cb, p, n) - cb) * ok[:, None]).repeat_interleave(3, 0)
             total = torch.zeros_like(x).index_add(0, fb.reshape(-1), shift)
             count = torch.zeros(len(x), device=x.device).index_add(0, fb.reshape(-1), torch.ones(len(shift), device=x.device))

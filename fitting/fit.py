@@ -791,7 +791,8 @@ class Fitter:
         for g in self.garments.values():
             g.z.requires_grad_(True)
         it_global = 0
-        for stage, n in zip(STAGES, c.stage_iters(bool(self.garments))):
+        iters = c.stage_iters(bool(self.garments))
+        for stage, n in zip(STAGES, iters):
             if stage == "garments" and not self.garments:
                 continue
             t_stage = time.perf_counter()
@@ -800,7 +801,7 @@ class Fitter:
             opt = self._optimizer(stage)
             base_lrs = [grp["lr"] for grp in opt.param_groups]
             for i in range(n):
-                self._kp_sigma = _keypoint_sigma_schedule(c, stage, i, *c.stage_iters(bool(self.garments))[:2])
+                self._kp_sigma = _keypoint_sigma_schedule(c, stage, i, *iters[:2])
                 final = {"garments": c.garment_lr_final, "body": c.body_lr_final}.get(stage, 1.0)
                 if final != 1.0:
                     for grp, lr in zip(opt.param_groups, base_lrs):
