@@ -119,7 +119,11 @@ def truth_metrics(truth: dict, garment: str, body) -> dict:
 
 def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resolution: int,
              variants: tuple[str, ...] = VARIANTS, latent_search: bool = True,
-             surface_tracking: bool = True, overrides: dict | None = None) -> dict:
+             surface_tracking: bool = True, overrides: dict | None = None,
+             only: tuple[int, ...] | None = None) -> dict:
+    """Fit and score the first ``n`` picked frames (``only``: just these item numbers of them,
+    numbered as in a full run, so their folders and seeds are the same); writes ``results.json``
+    and ``table.md`` over the items fitted in this call."""
     import torch
     from tqdm import tqdm
 
@@ -155,9 +159,14 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
     if iters:
         cfg = replace(cfg, iters=iters)
     camera = Camera(2.0 * resolution, 2.0 * resolution, resolution / 2, resolution / 2, resolution, resolution)
-    items = pick_frames(data_dir, n, seed)
+    items = list(enumerate(pick_frames(data_dir, n, seed)))
+    if only is not None:
+        bad = [k for k in only if not 0 <= k < n]
+        if bad:
+            raise ValueError(f"--items {bad[0]}: outside the {n} items of --n {n} (0 to {n - 1})")
+        items = [items[k] for k in sorted(set(only))]
     results = []
-    for k, (seq_id, frame) in enumerate(tqdm(items, desc="eval-synthetic", unit="item")):
+    for k, (seq_id, frame) in tqdm(items, desc="eval-synthetic", unit="item"):
         item = out_dir / "items" / f"{k:03d}_{seq_id}_f{frame:03d}"
         done = item / "results.json"
         rec = json.loads(done.read_text()) if done.exists() else None
@@ -229,6 +238,7 @@ def summarise(results: list[dict]) -> dict:
     for key in ("init_mve_mm", "init_mve_centred_mm"):
         inits = [r[key] for r in results if key in r]
         out[key] = float(np.mean(inits)) if inits else None
+    out["n_items"] = len(results)
     return out
 
 
@@ -257,9 +267,19 @@ def _cmd(args) -> int:
 
     summary = run_eval(args.n, args.out, args.data, args.iters, args.seed, args.resolution, variants,
                        latent_search=not args.no_latent_search, surface_tracking=not args.no_surface_tracking,
-                       overrides=config_overrides(args.set))
-    print(table_markdown(summary, args.n))
+                       overrides=config_overrides(args.set), only=_item_numbers(args.items))
+    print(table_markdown(summary, summary["n_items"]))
     return 0
+
+
+def _item_numbers(text: str | None) -> tuple[int, ...] | None:
+    """``--items 3,8`` → (3, 8); None when not given."""
+    if not text:
+        return None
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise ValueError(f"--items {text!r}: expected comma-separated item numbers, e.g. 3,8") from None
 
 
 def register(sub) -> None:
@@ -288,6 +308,9 @@ def register(sub) -> None:
     p.add_argument("--iters", type=int, help="iterations per fit (default: FitConfig.iters)")
     p.add_argument("--resolution", type=int, default=256, help="rendered label-map size")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--items", metavar="K,K,...",
+                   help="fit only these item numbers of the --n picked (e.g. 8 or 3,8), numbered and seeded as "
+                        "in the full run: a cheap check of one item")
     p.add_argument("--variants", default=",".join(VARIANTS),
                    help="fits per item, comma-separated (default all: ours, ours_gt_body, baseline); a rerun "
                         "fits only the variants an item's results.json lacks")

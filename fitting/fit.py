@@ -142,6 +142,9 @@ class FitConfig:
         stage_fractions: share of ``global``, ``body``, ``garments``. (Default: (0.2, 0.35, 0.45))
         resolution: longest side of the rendered masks (the target is resampled). (Default: 256)
         spp: samples per pixel of the differentiable render. (Default: 4)
+        grad_spp: samples per pixel of its gradient pass (the silhouette samples; see
+            :class:`fitting.render.MaskRenderer`), 0: as the primal render (``spp``, ``garment_spp``).
+            (Default: 0)
         lr_transl / lr_pose / lr_betas / lr_latent / lr_focal: Adam step sizes.
         w_silhouette: weight of the whole-person IoU. (Default: 1.0)
         w_keypoints: weight of the 2D keypoint term (pixels² / image diagonal², robust). (Default: 1.0)
@@ -192,6 +195,10 @@ class FitConfig:
             in the IR metric, and points leave through faces not buried in another body part);
             once per fit, as it costs ~0.35 s per garment (``benchmarks/fit.py``: collision
             1.0 → 1.7 s). (Default: True)
+        two_sided_garments: garments are rendered two-sided (:class:`fitting.render.MeshInput`):
+            where a draped shell folds, or through an opening, the back of a garment shows as the
+            garment instead of a black hole (0.5–5.4 % of a fitted garment's pixels on
+            eval-synthetic items, session 12). (Default: True)
         lazy_sdf: evaluate the garment SDF only in the backward pass and only at vertices whose
             gradient is non-zero (:func:`lazy_surface`); False: at every vertex in the forward
             pass (:func:`dig_models.meshing.differentiable_surface`). (Default: True)
@@ -230,6 +237,7 @@ class FitConfig:
     stage_fractions: tuple[float, float, float] = (0.2, 0.35, 0.45)
     resolution: int = 256
     spp: int = 4
+    grad_spp: int = 0
     lr_transl: float = 0.02
     lr_pose: float = 0.03
     lr_betas: float = 0.05
@@ -258,6 +266,7 @@ class FitConfig:
     interpenetration_margin: float = 0.005
     interpenetration_body_grad: bool = True
     collision_union: bool = True
+    two_sided_garments: bool = True
     body_free_under_garments: bool = True
     collision_margin: float = 0.004
     lazy_sdf: bool = True
@@ -434,7 +443,7 @@ class Fitter:
         self.pose_prior, self.shape_prior = pose_prior, shape_prior
         self.keypoints = keypoints
         self.optimise_focal = optimise_focal
-        self.renderer = MaskRenderer(camera, num_classes=3, spp=config.spp, device=device)
+        self.renderer = MaskRenderer(camera, num_classes=3, spp=config.spp, device=device, grad_spp=config.grad_spp)
         # coarse-to-fine: the global and body stages render at half resolution (4× fewer
         # pixels; the silhouette gradients there are about placing limbs, not details)
         h, w = target.shape[:2]
@@ -483,7 +492,7 @@ class Fitter:
                                                      mode="area")[0].permute(1, 2, 0).contiguous()
         if (w, h) == (w0, h0) and spp == self.config.spp:
             return cam, self.renderer, target
-        return cam, MaskRenderer(cam, num_classes=3, spp=spp, device=device), target
+        return cam, MaskRenderer(cam, num_classes=3, spp=spp, device=device, grad_spp=self.config.grad_spp), target
 
     # ---------------------------------------------------------------- garments
     def _extract(self, g: GarmentState, decimate: bool = True) -> None:
@@ -617,7 +626,7 @@ class Fitter:
                 for other, om in current.items():
                     fm = m if other == name else om
                     if fm is not None:
-                        meshes.append(MeshInput(self._to_camera(fm[1]), fm[0], LABEL_OF[other]))
+                        meshes.append(MeshInput(self._to_camera(fm[1]), fm[0], LABEL_OF[other], self.config.two_sided_garments))
                 t = time.perf_counter()
                 masks = renderer.render(meshes, seed=self.config.seed * 100003 + 7919 + k)
                 self.timing["render"] += time.perf_counter() - t
@@ -664,7 +673,7 @@ class Fitter:
                          else self._collider.push(v))
                     self.timing["collision"] += time.perf_counter() - t
                 posed[name] = v
-                meshes.append(MeshInput(self._to_camera(v), g.faces, LABEL_OF[name]))
+                meshes.append(MeshInput(self._to_camera(v), g.faces, LABEL_OF[name], self.config.two_sided_garments))
         if not render:
             return out, posed, None
         t = time.perf_counter()
@@ -841,7 +850,8 @@ class Fitter:
         out, posed, _ = self.render_all("final", 10 ** 6, render=False)
         masks = self.renderer.render_target(
             [MeshInput(self._to_camera(out.vertices[0]), self.body.faces, 0)]
-            + [MeshInput(self._to_camera(v), self.garments[k].faces, LABEL_OF[k]) for k, v in posed.items()], spp=32)
+            + [MeshInput(self._to_camera(v), self.garments[k].faces, LABEL_OF[k], self.config.two_sided_garments)
+               for k, v in posed.items()], spp=32)
         iou = iou_per_class(masks, self.target)
         ious = {name: float(iou[i]) for i, name in enumerate(DIG_CLASSES) if not math.isnan(float(iou[i]))}
         cam = self.camera

@@ -25,6 +25,17 @@ tensors through ``@dr.wrap(source='torch', target='drjit')``.
    * - mesh ``mesh_k``
      - ``area`` emitter (radiance = class colour), ``diffuse`` BSDF (reflectance 0)
 
+Mitsuba's ``area`` emitter emits on the front side only, so a triangle seen from behind is
+black and hides what is behind it. Garments are seen from behind through their openings (a
+collar, a trouser leg seen from below: single-sheet simulated cloth) and where a draped shell
+folds; a segmentation labels those pixels as the garment. ``MeshInput.two_sided`` adds a
+reversed copy of the mesh ``BACK_OFFSET`` behind it (along the vertex normals), in its own
+*back slot* whose ``silhouette_sampling_weight`` is 0: it fills what the front side leaves
+black, takes no silhouette samples from the mesh's own, and carries no gradient. Measured on
+the 20 items of ``dig eval-synthetic --n 20`` (session 12): one-sided, 2.2 % of the simulated
+garments' visible pixels (up to 13.7 % on a pair of shorts seen from below) were back faces
+rendered as background, and 0.5–5.4 % of the fitted garments'.
+
 Classes are packed three to a pass (RGB); C classes take ceil(C / 3) passes of the
 same scene with other radiances, all inside one wrapped call. Mesh topology may change
 between calls (marching cubes re-extracts garments): new ``faces`` and
@@ -47,6 +58,7 @@ logger = logging.getLogger(__name__)
 
 # A placeholder triangle behind the camera stands in for an empty mesh slot.
 _HIDDEN_TRIANGLE = ((0.0, 0.0, -10.0), (1e-3, 0.0, -10.0), (0.0, 1e-3, -10.0))
+BACK_OFFSET = 1e-3  # metres: the reversed copy of a two-sided mesh lies this far behind it
 
 
 @dataclass(frozen=True)
@@ -57,11 +69,14 @@ class MeshInput:
         vertices: (V, 3) float tensor, camera frame in metres; may require grad.
         faces: (F, 3) integer tensor of vertex indices.
         label: class index in ``[0, num_classes)``; channel ``label`` of the output.
+        two_sided: the back side shows the class too (see the module doc); for garments,
+            not for closed bodies. (Default: False)
     """
 
     vertices: torch.Tensor
     faces: torch.Tensor
     label: int
+    two_sided: bool = False
 
 
 class MaskRenderer:
@@ -71,7 +86,13 @@ class MaskRenderer:
 
     Parameter ``num_classes`` (``int``): output channels C. (Default: 3)
 
-    Parameter ``spp`` (``int``): samples per pixel of the differentiable path. (Default: 4)
+    Parameter ``spp`` (``int``): samples per pixel of the primal render. (Default: 4)
+
+    Parameter ``grad_spp`` (``int``): samples per pixel of the gradient pass (the silhouette
+    samples of the projective integrator), 0: ``spp``. The backward pass costs ~0.6 µs per
+    silhouette sample and kernel, two kernels, whatever the scene (body alone at 192²: 64 /
+    108 / 206 ms at 1 / 2 / 4 spp on the 2-core machine), while the primal render's cost is
+    mostly the scene update; so the gradient's sample count is set apart. (Default: 0)
 
     Parameter ``device`` (``str``): ``'auto'``, ``'cpu'`` or ``'cuda'``; the Mitsuba
     variant is chosen once per process by :func:`fitting.backend.init_mitsuba`.
@@ -91,7 +112,7 @@ class MaskRenderer:
     INTEGRATOR = {"type": "prb_projective", "max_depth": 1, "sppc": 0, "sppi": 0}
     DIRECT_PROJECTIVE = {"type": "direct_projective", "sppi": 0}
 
-    def __init__(self, camera: Camera, num_classes: int = 3, spp: int = 4, device: str = "auto"):
+    def __init__(self, camera: Camera, num_classes: int = 3, spp: int = 4, device: str = "auto", grad_spp: int = 0):
         self.integrator = dict(self.INTEGRATOR)
         if not isinstance(camera, Camera):
             raise TypeError(f"camera must be a fitting.camera.Camera, got {type(camera).__name__}")
@@ -99,18 +120,22 @@ class MaskRenderer:
             raise ValueError(f"num_classes must be >= 1, got {num_classes}")
         if spp < 1:
             raise ValueError(f"spp must be >= 1, got {spp}")
+        if grad_spp < 0:
+            raise ValueError(f"grad_spp must be >= 0 (0: spp), got {grad_spp}")
         self.info = init_mitsuba(device)
         self.camera = camera
         self.num_classes = int(num_classes)
         self.spp = int(spp)
+        self.grad_spp = int(grad_spp)
         self.num_passes = math.ceil(self.num_classes / 3)
         self._scene = None
         self._params = None
-        self._slots = 0
+        self._slots = 0   # all mesh slots: front ones first, then back ones
+        self._front = 0
         self._wrapped = self._make_wrapped()
 
     # ------------------------------------------------------------------ scene
-    def _scene_dict(self, slots: int) -> dict:
+    def _scene_dict(self, front: int, back: int) -> dict:
         import mitsuba as mi
 
         cam = self.camera
@@ -139,15 +164,17 @@ class MaskRenderer:
                 "sampler": {"type": "independent", "sample_count": self.spp},
             },
         }
-        for k in range(slots):
-            scene[f"mesh_{k}"] = self._placeholder_mesh(f"mesh_{k}")
+        for k in range(front + back):
+            scene[f"mesh_{k}"] = self._placeholder_mesh(f"mesh_{k}", silhouettes=k < front)
         return scene
 
     @staticmethod
-    def _placeholder_mesh(name: str):
+    def _placeholder_mesh(name: str, silhouettes: bool = True):
         import mitsuba as mi
 
         props = mi.Properties()
+        if not silhouettes:  # a back slot: no silhouette samples (see the module doc)
+            props["silhouette_sampling_weight"] = 0.0
         props["bsdf"] = mi.load_dict({"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}})
         props["emitter"] = mi.load_dict({"type": "area", "radiance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}})
         mesh = mi.Mesh(name, 3, 1, props=props, has_vertex_normals=False, has_vertex_texcoords=False)
@@ -157,17 +184,18 @@ class MaskRenderer:
         p.update()
         return mesh
 
-    def _ensure_slots(self, n: int) -> None:
-        if self._scene is not None and n <= self._slots:
+    def _ensure_slots(self, front: int, back: int = 0) -> None:
+        if self._scene is not None and front <= self._front and back <= self._slots - self._front:
             return
         import mitsuba as mi
 
-        slots = max(n, 4)
-        self._scene = mi.load_dict(self._scene_dict(slots))
+        front = max(front, 4, self._front)
+        back = max(back, 2, self._slots - self._front)  # room for two garments: no rebuild in a fit
+        self._scene = mi.load_dict(self._scene_dict(front, back))
         self._params = mi.traverse(self._scene)
-        self._slots = slots
-        self._slot_topology = ["unset"] * slots  # forces the first write of every slot
-        logger.debug("mask scene built with %d mesh slots", slots)
+        self._slots, self._front = front + back, front
+        self._slot_topology = ["unset"] * self._slots  # forces the first write of every slot
+        logger.debug("mask scene built with %d front and %d back mesh slots", front, back)
 
     # --------------------------------------------------------------- wrapped
     def _make_wrapped(self):
@@ -177,7 +205,7 @@ class MaskRenderer:
         renderer = self
 
         @dr.wrap(source="torch", target="drjit")
-        def render_drjit(vertices, faces, labels, spp, seed):
+        def render_drjit(vertices, faces, labels, spp, spp_grad, seed):
             # faces[k] is None where slot k keeps the topology it has: writing faces makes
             # Mitsuba rebuild the mesh's edge tables for silhouette sampling (~50 ms for the
             # 27k-triangle body), so only changed topologies are written
@@ -206,7 +234,8 @@ class MaskRenderer:
                         colour[c] = 1.0
                     params[f"mesh_{k}.emitter.radiance.value"] = mi.Color3f(*colour)
                 params.update()
-                images.append(mi.render(renderer._scene, params, spp=spp, seed=seed + 2 * p, seed_grad=seed + 2 * p + 1))
+                images.append(mi.render(renderer._scene, params, spp=spp, spp_grad=spp_grad,
+                                        seed=seed + 2 * p, seed_grad=seed + 2 * p + 1))
             return tuple(images)
 
         return render_drjit
@@ -234,42 +263,64 @@ class MaskRenderer:
             meshes: the meshes to draw, in any order (visibility decides occlusion).
             seed: sampler seed of the primal pass; the gradient pass uses ``seed + 1``.
                 Vary it between optimisation steps to decorrelate the noise.
-            spp: samples per pixel; default: the renderer's ``spp``.
+            spp: samples per pixel; default: the renderer's ``spp`` (and then its
+                ``grad_spp`` for the gradient pass; with ``spp`` given, that too).
 
         Returns:
             (H, W, C) float32 tensor in [0, 1] on the vertices' device, differentiable
             w.r.t. every ``MeshInput.vertices`` that requires grad.
         """
         self._check(meshes)
-        self._ensure_slots(len(meshes))
-        device = meshes[0].vertices.device
+        meshes = [m for m in meshes if m.faces.shape[0] > 0]
+        backs = [m for m in meshes if m.two_sided]
+        self._ensure_slots(len(meshes), len(backs))
+        device = meshes[0].vertices.device if meshes else torch.device("cpu")
         # the CUDA variant exchanges CUDA tensors with torch; the LLVM one CPU tensors
         rdev = "cuda" if self.info.device == "cuda" else "cpu"
+        slots = (meshes + [None] * (self._front - len(meshes))
+                 + backs + [None] * (self._slots - self._front - len(backs)))
         verts, faces, labels = [], [], []
-        for k in range(self._slots):
-            m = meshes[k] if k < len(meshes) else None
-            if m is not None and m.faces.shape[0] == 0:
-                m = None
-            verts.append(None if m is None else m.vertices.to(rdev, torch.float32).contiguous())
+        for k, m in enumerate(slots):
+            back = k >= self._front
+            if m is None:
+                verts.append(None)
+            elif back:  # the reversed copy, BACK_OFFSET behind along the vertex normals, no gradient
+                verts.append((m.vertices.detach() - BACK_OFFSET * vertex_normals(m.vertices.detach(), m.faces))
+                             .to(rdev, torch.float32).contiguous())
+            else:
+                verts.append(m.vertices.to(rdev, torch.float32).contiguous())
             # topology key: the faces tensor itself (kept referenced, so never a recycled id)
             # and its in-place version counter; None: a hidden slot
             key = None if m is None else (m.faces, m.faces._version)
             old = self._slot_topology[k]
             same = (key is None and old is None) or (key is not None and isinstance(old, tuple)
                                                        and old[0] is key[0] and old[1] == key[1])
-            faces.append(None if same else
-                         (m.faces.to(rdev, torch.int32).contiguous() if m is not None else torch.zeros(0, 3, dtype=torch.int32)))
+            if same:
+                faces.append(None)
+            elif m is None:
+                faces.append(torch.zeros(0, 3, dtype=torch.int32))
+            else:
+                faces.append((m.faces.flip(1) if back else m.faces).to(rdev, torch.int32).contiguous())
             self._slot_topology[k] = key
             labels.append(int(m.label) if m is not None else -1)
-        images = self._wrapped(verts, faces, labels, int(spp or self.spp), int(seed) * 4)
+        spp_grad = int(spp or self.grad_spp or self.spp)
+        images = self._wrapped(verts, faces, labels, int(spp or self.spp), spp_grad, int(seed) * 4)
         out = torch.cat([im.to(device) for im in images], dim=-1)[..., : self.num_classes]
         return out.clamp(0.0, 1.0) if not out.requires_grad else out
 
     @torch.no_grad()
     def render_target(self, meshes: list[MeshInput], spp: int = 64, seed: int = 12345) -> torch.Tensor:
         """Non-differentiable high-spp masks, e.g. to make targets: (H, W, C) in [0, 1]."""
-        meshes = [MeshInput(m.vertices.detach(), m.faces, m.label) for m in meshes]
+        meshes = [MeshInput(m.vertices.detach(), m.faces, m.label, m.two_sided) for m in meshes]
         return self.render(meshes, seed=seed, spp=spp).clamp(0.0, 1.0)
+
+
+def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """(V, 3) unit area-weighted vertex normals of a triangle mesh (0 at unused vertices)."""
+    tri = vertices[faces]
+    fn = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    vn = torch.zeros_like(vertices).index_add_(0, faces.reshape(-1), fn.repeat_interleave(3, 0))
+    return torch.nn.functional.normalize(vn, dim=-1)
 
 
 def soft_iou_loss(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None,

@@ -59,3 +59,19 @@ def test_eval_synthetic_fits_and_fills_in_missing_variants(one_item_data, tiny_w
     monkeypatch.setenv("DIG_WEIGHTS_DIR", str(other))
     with pytest.raises(ValueError, match="weights="):
         run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48, variants=("ours_gt_body",))
+
+
+def test_eval_synthetic_items_fits_only_the_named_items(one_item_data, tiny_weights, tmp_path, monkeypatch):  # noqa: F811
+    from fitting.eval_synthetic import _item_numbers, pick_frames, run_eval
+
+    monkeypatch.setenv("DIG_WEIGHTS_DIR", str(tiny_weights))
+    out = tmp_path / "eval"
+    s = run_eval(2, str(out), str(one_item_data), iters=2, seed=0, resolution=48, variants=("ours_gt_body",), only=(1,))
+    (item,) = (out / "items").iterdir()
+    seq, frame = pick_frames(one_item_data, 2, 0)[1]   # numbered and chosen as in the full run
+    assert item.name == f"001_{seq}_f{frame:03d}" and s["n_items"] == 1
+    with pytest.raises(ValueError, match="outside the 2 items"):
+        run_eval(2, str(out), str(one_item_data), iters=2, seed=0, resolution=48, variants=("ours_gt_body",), only=(2,))
+    assert _item_numbers("3, 8") == (3, 8) and _item_numbers(None) is None
+    with pytest.raises(ValueError, match="item numbers"):
+        _item_numbers("eight")

@@ -96,6 +96,57 @@ def test_soft_iou_gradient_matches_finite_differences(renderer):
     assert rel.max().item() < 0.10, (grads, fd)
 
 
+def test_two_sided_meshes_show_their_back_faces(renderer):
+    """A sheet seen from behind is black with Mitsuba's one-sided area emitter (and hides what
+    is behind it); two-sided it shows its class, seen from the front it is unchanged, and the
+    silhouette gradient is the front side's."""
+    v, f = square(0.2, 0.6, -0.4, 0.0, 2.0)       # 20 × 20 px, facing the camera
+    bv, bf = square(-0.4, 0.8, -0.6, 0.2, 3.0)    # a "body" behind it
+    back = f.flip(1)
+    one = renderer.render_target([MeshInput(bv, bf, 0), MeshInput(v, back, 1)], spp=16)
+    two = renderer.render_target([MeshInput(bv, bf, 0), MeshInput(v, back, 1, two_sided=True)], spp=16)
+    assert one[..., 1].sum().item() == 0.0
+    assert two[..., 1].sum().item() == pytest.approx(400.0, rel=0.01)
+    assert one[..., 0].sum().item() - two[..., 0].sum().item() == pytest.approx(0.0, abs=1.0)  # hidden either way
+    front = renderer.render_target([MeshInput(v, f, 1, two_sided=True)], spp=16)
+    assert torch.equal(front, renderer.render_target([MeshInput(v, f, 1)], spp=16))
+    d, df = disc(0.0, 0.0, 0.3, 2.0, n=128)
+    target = renderer.render_target([MeshInput(d + torch.tensor([0.06, -0.04, 0.0]), df, 1)], spp=64)
+    grads = []
+    for two_sided in (False, True):
+        t = torch.zeros(3, requires_grad=True)
+        soft_iou_loss(renderer.render([MeshInput(d + t, df, 1, two_sided)], seed=3), target).backward()
+        grads.append(t.grad)
+    assert torch.allclose(grads[0], grads[1], rtol=1e-4, atol=1e-6)
+
+
+def test_grad_spp_sets_the_gradient_samples_apart():
+    """grad_spp = 1: the gradient pass takes 1 silhouette sample per pixel (noisier, cheaper)
+    while the primal keeps spp; averaged over seeds it is the same gradient."""
+    v, f = disc(0.0, 0.0, 0.3, 2.0, n=128)
+    fine = MaskRenderer(CAM, num_classes=3, spp=4)
+    target = fine.render_target([MeshInput(v + torch.tensor([0.06, -0.04, 0.0]), f, 1)], spp=64)
+
+    def grads(r, seeds):
+        out = []
+        for s in seeds:
+            t = torch.zeros(3, requires_grad=True)
+            masks = r.render([MeshInput(v + t, f, 1)], seed=s)
+            soft_iou_loss(masks, target).backward()
+            out.append(t.grad[:2])
+        return torch.stack(out), masks
+
+    coarse = MaskRenderer(CAM, num_classes=3, spp=4, grad_spp=1)
+    g1, m1 = grads(coarse, range(24))
+    g16, m16 = grads(MaskRenderer(CAM, num_classes=3, spp=4, grad_spp=16), range(24))
+    _, m4 = grads(fine, [23])
+    assert torch.equal(m1.detach(), m4.detach()) and torch.equal(m16.detach(), m4.detach())  # primal: spp 4 in all
+    assert ((g1.mean(0) - g16.mean(0)).abs() / g16.mean(0).abs()).max() < 0.15
+    assert (g1.std(0) > 2.0 * g16.std(0)).all()  # 16× the samples: ~4× less spread
+    with pytest.raises(ValueError, match="grad_spp"):
+        MaskRenderer(CAM, num_classes=3, grad_spp=-1)
+
+
 def test_iou_helpers():
     a = torch.zeros(4, 4, 2)
     b = torch.zeros(4, 4, 2)
