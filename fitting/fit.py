@@ -144,7 +144,12 @@ class FitConfig:
         spp: samples per pixel of the differentiable render. (Default: 4)
         grad_spp: samples per pixel of its gradient pass (the silhouette samples; see
             :class:`fitting.render.MaskRenderer`), 0: as the primal render (``spp``, ``garment_spp``).
-            (Default: 0)
+            The backward pass costs per silhouette sample; 1 instead of 4 (global, body) and 2
+            (garments) took ``benchmarks/fit.py`` from 70.3 to 60.8 s (backward 29.7 → 20.3 s,
+            session 12), and on ``dig eval-synthetic --n 20`` (``--set grad_spp=1`` beside
+            session 11's run, its one-sided targets) the mean IoU of ``ours`` went 0.906 → 0.908 (better
+            on 15 of 20 items), centred body MVE 52.3 → 50.4 mm, and ``ours_gt_body`` stayed
+            (0.913 / CD 4.71 → 0.913 / 4.73 ×1e-4 on the 15 items run). (Default: 1)
         lr_transl / lr_pose / lr_betas / lr_latent / lr_focal: Adam step sizes.
         w_silhouette: weight of the whole-person IoU. (Default: 1.0)
         w_keypoints: weight of the 2D keypoint term (pixels² / image diagonal², robust). (Default: 1.0)
@@ -237,7 +242,7 @@ class FitConfig:
     stage_fractions: tuple[float, float, float] = (0.2, 0.35, 0.45)
     resolution: int = 256
     spp: int = 4
-    grad_spp: int = 0
+    grad_spp: int = 1
     lr_transl: float = 0.02
     lr_pose: float = 0.03
     lr_betas: float = 0.05
