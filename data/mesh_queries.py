@@ -196,8 +196,18 @@ class MeshQuery:
         return s * torch.linalg.norm(points - closest, dim=-1)
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(V, 3) float32 unit area-weighted vertex normals (outward for an outward-oriented mesh)."""
+def vertex_normals(vertices, faces):
+    """(V, 3) unit area-weighted vertex normals (outward for an outward-oriented mesh; 0 at
+    unused vertices): float32 numpy for numpy input; for torch input a torch tensor of the
+    vertices' dtype and device (differentiable)."""
+    if hasattr(vertices, "detach"):  # torch
+        import torch
+
+        faces = torch.as_tensor(faces, dtype=torch.long, device=vertices.device)
+        tri = vertices[faces]
+        fn = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])   # length = 2·area
+        vn = torch.zeros_like(vertices).index_add(0, faces.reshape(-1), fn.repeat_interleave(3, 0))
+        return torch.nn.functional.normalize(vn, dim=-1)
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # length = 2·area

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import torch
 
-from data.mesh_queries import MeshQuery
+from data.mesh_queries import MeshQuery, vertex_normals
 
 DEFAULT_MARGIN = 0.004  # metres: a face centroid between two pushed vertices stays outside on curved skin
 FACE_PUSH_DEPTH = 0.01  # metres: deeper face centroids are faces bridging overlapping parts; left alone
@@ -76,10 +76,7 @@ class BodyCollider:
         curve crosses counts as buried: its exposed part is a crease, where a push along the
         face normal lands in the other part.)"""
         v = self.vertices.detach()
-        tri = v[self.faces]
-        fn = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])   # area-weighted
-        vn = torch.zeros_like(v).index_add(0, self.faces.reshape(-1), fn.repeat_interleave(3, 0))
-        probe = v + BURIED_PROBE * torch.nn.functional.normalize(vn, dim=-1)
+        probe = v + BURIED_PROBE * vertex_normals(v, self.faces)
         inside = torch.from_numpy(self._query.contains(probe.numpy(), sign="winding"))
         return inside[self.faces].any(1)
 

@@ -699,7 +699,7 @@ class Fitter:
         inner-sheet vertex pushed out of the body moves the surface into the shell, i.e. thins
         it through z until the garment vanishes (measured: all garment IoUs 0 at w = 1), and
         detaching its x instead lets the body escape rigidly from the garment (body IoU 0)."""
-        from data.mesh_queries import MeshQuery
+        from data.mesh_queries import MeshQuery, vertex_normals
 
         t = time.perf_counter()
         c = self.config
@@ -717,9 +717,7 @@ class Fitter:
             with torch.no_grad():
                 bd = bv.detach()
                 n_body = torch.linalg.cross(bd[bf[face, 1]] - bd[bf[face, 0]], bd[bf[face, 2]] - bd[bf[face, 0]])
-                vd, gf = v.detach(), self.garments[name].faces
-                fn = torch.linalg.cross(vd[gf[:, 1]] - vd[gf[:, 0]], vd[gf[:, 2]] - vd[gf[:, 0]])
-                n_garment = torch.zeros_like(vd).index_add_(0, gf.reshape(-1), fn.repeat_interleave(3, 0))
+                n_garment = vertex_normals(v.detach(), self.garments[name].faces)
                 outer = (n_garment * n_body).sum(-1) > 0
             p = (torch.from_numpy(q.bary)[..., None] * bv[bf[face]]).sum(1)
             d = torch.from_numpy(q.sign) * ((v - p) ** 2).sum(-1).add(1e-12).sqrt()

@@ -51,6 +51,7 @@ from dataclasses import dataclass
 
 import torch
 
+from data.mesh_queries import vertex_normals
 from fitting.backend import init_mitsuba
 from fitting.camera import Camera
 
@@ -314,13 +315,6 @@ class MaskRenderer:
         meshes = [MeshInput(m.vertices.detach(), m.faces, m.label, m.two_sided) for m in meshes]
         return self.render(meshes, seed=seed, spp=spp).clamp(0.0, 1.0)
 
-
-def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """(V, 3) unit area-weighted vertex normals of a triangle mesh (0 at unused vertices)."""
-    tri = vertices[faces]
-    fn = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    vn = torch.zeros_like(vertices).index_add_(0, faces.reshape(-1), fn.repeat_interleave(3, 0))
-    return torch.nn.functional.normalize(vn, dim=-1)
 
 
 def soft_iou_loss(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None,

@@ -4,6 +4,7 @@ import json
 import math
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -119,12 +120,16 @@ def test_tiny_end_to_end_fit_writes_everything(tmp_path, anny_body, tiny_weights
     params = json.loads((out / "params.json").read_text())
     assert len(params["garments"]["upper"]["z"]) == 12 and len(params["body"]["pose"]) == 31
     assert not any(p.name.startswith(".") for p in tmp_path.iterdir())  # no partial folder left
+    # the optional interpenetration penalty enters the garment stage's loss
+    res = run_fit(inputs, str(tmp_path / "out_ip"), replace(cfg, iters=8, w_interpenetration=0.3),
+                  weights=str(tiny_weights), show_progress=False)
+    ip = [h["interpenetration"] for h in res.history if h["stage"] == 2]
+    assert ip and all(np.isfinite(ip)) and min(ip) >= 0.0
 
 
 def test_body_stages_ignore_garment_pixels(anny_body, tiny_weights):
     """Before the garments are fitted, the silhouette term does not care whether the body
     covers the target's garment pixels (body_free_under_garments), and does otherwise."""
-    from dataclasses import replace
 
     from dig_models.garment_model import load_garment_model
 
