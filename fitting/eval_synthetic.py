@@ -17,29 +17,32 @@ the garment inside the fitted body, body MVE (mm) and the per-class IoU. The ``t
 the IR of the simulated garment on its own body: where the body overlaps itself (thighs pressed
 together) the simulated cloth is inside the other part too, and a fit's IR is read against it.
 
-Figures (session 11, shipped weights, ``dig eval-synthetic --n 20 --out out/eval_s11_ks01``
-with the session-11 defaults, 10 upper and 10 lower items, 2-core CPU, two to three jobs at a
-time, so s / fit is ~2× an idle machine's; the baseline rows are session 10's, which this
-session's changes do not touch):
+Figures (session 12, shipped weights, ``dig eval-synthetic --n 20 --out out/eval_s12`` with the
+session-12 defaults, run as two halves side by side (``--items 0,...,9`` and ``--items 10,...,19``
+into one folder, then a rerun that fits nothing and writes the table), 10 upper and 10 lower
+items, 2-core CPU with two to three jobs at a time, so s / fit is ~2× an idle machine's):
 
 | method / garment | CD (×10⁻⁴) | NC (%) | IR (%) | centred body MVE (mm) | mean IoU | s / fit |
 |---|---|---|---|---|---|---|
-| ours / upper | 621.6 | 73.2 | 0.52 | 55.6 | 0.911 | 102.6 |
-| ours / lower | 167.1 | 72.4 | 0.50 | 49.0 | 0.900 | 95.9 |
-| ours, GT body / upper | 5.26 | 85.8 | 0.65 | – | 0.901 | 65.1 |
-| ours, GT body / lower | 5.23 | 84.4 | 0.70 | – | 0.917 | 63.5 |
-| baseline / upper (session 10) | 8.74 | 83.2 | 4.38 | – | 0.888 | 37.9 |
-| baseline / lower (session 10) | 8.39 | 83.1 | 5.69 | – | 0.882 | 36.8 |
+| ours / upper | 635.4 | 73.0 | 0.69 | 51.7 | 0.916 | 74.3 |
+| ours / lower | 168.0 | 72.1 | 0.59 | 49.3 | 0.902 | 67.6 |
+| ours, GT body / upper | 5.13 | 85.7 | 0.65 | – | 0.906 | 96.6 |
+| ours, GT body / lower | 5.15 | 84.4 | 0.65 | – | 0.920 | 87.3 |
+| baseline / upper | 8.68 | 83.3 | 4.34 | – | 0.889 | 87.3 |
+| baseline / lower | 8.54 | 83.1 | 5.61 | – | 0.882 | 78.6 |
 | simulation / upper, lower | – | – | 2.52, 1.66 | – | – | – |
 
-The perturbed initialisation's centred MVE is 175.1 mm (−68 % / −72 % after the fit). Against
-session 10 (0.892 / 0.905 mean IoU, IR 1.05 / 1.10, GT body IR 1.26 / 1.26): the meshes written
-are pushed out of the body's union volume (``FitConfig.collision_union``), and the keypoint
-term starts wide (``keypoint_sigma_start`` 0.1; the same session with 0: ours mean IoU
-0.895 / 0.905, centred MVE 74.2 / 50.9 mm, out/eval_s11_default). ``ours``' CD is taken in the
-camera frame and is dominated by the body's depth, which one view does not fix (the uncentred
-MVE is 152 / 125 mm); the GT-body rows measure the garment. Mean IoU is the mean of the body's
-and the garment's.
+The perturbed initialisation's centred MVE is 175.1 mm (−70 % / −72 % after the fit). Session 12
+renders garments two-sided (:mod:`fitting.render`; the label maps had lost 2.2 % of the simulated
+garments' pixels to back faces) and takes one silhouette sample per pixel in the gradient pass
+(``FitConfig.grad_spp``). Against session 11 (out/eval_s11_ks01, one-sided targets; compare with
+``benchmarks/compare_eval.py``): ours mean IoU 0.911 / 0.900 → 0.916 / 0.902 (better on 13 of 20
+items), GT-body CD 5.26 / 5.23 → 5.13 / 5.15 (better on 17 of 20), baseline CD 8.74 / 8.39 → 8.68
+/ 8.54. With the targets fixed, the fits' own two-sidedness is worth little: on the 5 items with
+the most back faces, ``--set two_sided_garments=False`` gave the same mean IoU (0.870) and CD 7.88
+against 7.82. ``ours``' CD is taken in the camera frame and is dominated by the body's depth, which
+one view does not fix (the uncentred MVE is 151 / 118 mm); the GT-body rows measure the garment.
+Mean IoU is the mean of the body's and the garment's.
 
 Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks

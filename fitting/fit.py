@@ -200,10 +200,14 @@ class FitConfig:
             in the IR metric, and points leave through faces not buried in another body part);
             once per fit, as it costs ~0.35 s per garment (``benchmarks/fit.py``: collision
             1.0 → 1.7 s). (Default: True)
-        two_sided_garments: garments are rendered two-sided (:class:`fitting.render.MeshInput`):
-            where a draped shell folds, or through an opening, the back of a garment shows as the
-            garment instead of a black hole (0.5–5.4 % of a fitted garment's pixels on
-            eval-synthetic items, session 12). (Default: True)
+        two_sided_garments: the optimisation renders garments two-sided too
+            (:class:`fitting.render.MeshInput`: where a draped shell folds, the back of a garment
+            shows as the garment instead of a black hole; 0.5–5.4 % of a fitted garment's pixels
+            on eval-synthetic items, session 12). The final render (report IoU, masks.png) is
+            always two-sided. Off: the back copies cost ~75 ms per render and backward (fit
+            64.7 s against 60–61 s), and on the 5 eval-synthetic items with the most back faces
+            (``--items 1,8,14,17,19 --variants ours_gt_body``) two-sided fits gave the same mean
+            IoU (0.870) and CD 7.82 against 7.88 ×1e-4. (Default: False)
         lazy_sdf: evaluate the garment SDF only in the backward pass and only at vertices whose
             gradient is non-zero (:func:`lazy_surface`); False: at every vertex in the forward
             pass (:func:`dig_models.meshing.differentiable_surface`). (Default: True)
@@ -271,7 +275,7 @@ class FitConfig:
     interpenetration_margin: float = 0.005
     interpenetration_body_grad: bool = True
     collision_union: bool = True
-    two_sided_garments: bool = True
+    two_sided_garments: bool = False
     body_free_under_garments: bool = True
     collision_margin: float = 0.004
     lazy_sdf: bool = True
@@ -853,7 +857,7 @@ class Fitter:
         out, posed, _ = self.render_all("final", 10 ** 6, render=False)
         masks = self.renderer.render_target(
             [MeshInput(self._to_camera(out.vertices[0]), self.body.faces, 0)]
-            + [MeshInput(self._to_camera(v), self.garments[k].faces, LABEL_OF[k], self.config.two_sided_garments)
+            + [MeshInput(self._to_camera(v), self.garments[k].faces, LABEL_OF[k], two_sided=True)
                for k, v in posed.items()], spp=32)
         iou = iou_per_class(masks, self.target)
         ious = {name: float(iou[i]) for i, name in enumerate(DIG_CLASSES) if not math.isnan(float(iou[i]))}
