@@ -17,32 +17,37 @@ the garment inside the fitted body, body MVE (mm) and the per-class IoU. The ``t
 the IR of the simulated garment on its own body: where the body overlaps itself (thighs pressed
 together) the simulated cloth is inside the other part too, and a fit's IR is read against it.
 
-Figures (session 12, shipped weights, ``dig eval-synthetic --n 20 --out out/eval_s12`` with the
-session-12 defaults, run as two halves side by side (``--items 0,...,9`` and ``--items 10,...,19``
-into one folder, then a rerun that fits nothing and writes the table), 10 upper and 10 lower
-items, 2-core CPU with two to three jobs at a time, so s / fit is ~2× an idle machine's):
+Figures (session 12, shipped weights, ``dig eval-synthetic --n 20``, 10 upper and 10 lower items,
+run as two halves side by side (``--items 0,...,9`` and ``--items 10,...,19`` into one folder,
+then a rerun that fits nothing and writes the table), 2-core CPU with two to three jobs at a
+time, so s / fit is ~2× an idle machine's). The ``ours`` rows are the session-12 defaults
+(out/eval_s12b, ``--variants ours``); the GT-body and baseline rows were fitted with the garments
+also rendered two-sided while optimising (out/eval_s12, then the default), which measured no
+different (below):
 
 | method / garment | CD (×10⁻⁴) | NC (%) | IR (%) | centred body MVE (mm) | mean IoU | s / fit |
 |---|---|---|---|---|---|---|
-| ours / upper | 635.4 | 73.0 | 0.69 | 51.7 | 0.916 | 74.3 |
-| ours / lower | 168.0 | 72.1 | 0.59 | 49.3 | 0.902 | 67.6 |
+| ours / upper | 571.8 | 73.2 | 0.49 | 53.4 | 0.916 | 96.8 |
+| ours / lower | 162.2 | 71.5 | 0.44 | 47.2 | 0.901 | 80.9 |
 | ours, GT body / upper | 5.13 | 85.7 | 0.65 | – | 0.906 | 96.6 |
 | ours, GT body / lower | 5.15 | 84.4 | 0.65 | – | 0.920 | 87.3 |
 | baseline / upper | 8.68 | 83.3 | 4.34 | – | 0.889 | 87.3 |
 | baseline / lower | 8.54 | 83.1 | 5.61 | – | 0.882 | 78.6 |
 | simulation / upper, lower | – | – | 2.52, 1.66 | – | – | – |
 
-The perturbed initialisation's centred MVE is 175.1 mm (−70 % / −72 % after the fit). Session 12
-renders garments two-sided (:mod:`fitting.render`; the label maps had lost 2.2 % of the simulated
-garments' pixels to back faces) and takes one silhouette sample per pixel in the gradient pass
-(``FitConfig.grad_spp``). Against session 11 (out/eval_s11_ks01, one-sided targets; compare with
-``benchmarks/compare_eval.py``): ours mean IoU 0.911 / 0.900 → 0.916 / 0.902 (better on 13 of 20
-items), GT-body CD 5.26 / 5.23 → 5.13 / 5.15 (better on 17 of 20), baseline CD 8.74 / 8.39 → 8.68
-/ 8.54. With the targets fixed, the fits' own two-sidedness is worth little: on the 5 items with
-the most back faces, ``--set two_sided_garments=False`` gave the same mean IoU (0.870) and CD 7.88
-against 7.82. ``ours``' CD is taken in the camera frame and is dominated by the body's depth, which
-one view does not fix (the uncentred MVE is 151 / 118 mm); the GT-body rows measure the garment.
-Mean IoU is the mean of the body's and the garment's.
+The perturbed initialisation's centred MVE is 175.1 mm (−70 % / −73 % after the fit). Session 12
+renders the label maps' garments two-sided (:mod:`fitting.render`; one-sided, 2.2 % of the
+simulated garments' visible pixels were back faces labelled background) and takes one
+silhouette sample per pixel in the gradient pass (``FitConfig.grad_spp``). Against session 11
+(out/eval_s11_ks01, one-sided targets; ``benchmarks/compare_eval.py``): ours mean IoU
+0.911 / 0.900 → 0.916 / 0.901 (better on 13 of 20 items), centred MVE 55.6 / 49.0 → 53.4 / 47.2 mm,
+GT-body CD 5.26 / 5.23 → 5.13 / 5.15 (better on 17 of 20), baseline CD 8.74 / 8.39 → 8.68 / 8.54.
+``ours`` optimised two-sided (out/eval_s12) against one-sided (out/eval_s12b): mean IoU 0.909 /
+0.908 (10 of 20 each way), IR 0.64 / 0.47 %; GT body on the 5 items with the most back faces
+(``--items 1,8,14,17,19 --set two_sided_garments=False``): mean IoU 0.870 both, CD 7.82 / 7.88.
+``ours``' CD is taken in the camera frame and is dominated by the body's depth, which one view
+does not fix (the uncentred MVE is 152 / 129 mm); the GT-body rows measure the garment. Mean IoU
+is the mean of the body's and the garment's.
 
 Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks

@@ -31,12 +31,12 @@ iterations, this project's 2-core CPU machine while other jobs ran on it; second
 ±25 % with that load, and IoUs by ±0.05 between runs because drjit's scatter-add order is not
 deterministic):
 
-| | before | after (loaded) | session 3, idle | session 6, idle | session 8, idle | session 10, idle | session 11, idle |
-|---|---|---|---|---|---|---|---|
-| total | 370 s | 61–77 s | 53.2 s | 46.6 s | 60.3 s | 51.2 s | 67.3 s |
-| global / body / garments stages | 16 / 29 / 314 | 6–7 / 6–13 / 42–46 | 4.4 / 7.1 / 35.7 | 3.4 / 6.2 / 32.6 | 4.5 / 8.2 / 41.3 | 4.0 / 8.5 / 34.9 | 5.0 / 9.3 / 46.0 |
-| marching cubes / skinning MLPs / SDF | 61 / 38 / 33 | 9–10 / 11–15 / 0.6–0.8 | 8.2 / 8.9 / 0.6 | 8.1 / 6.2 / 2.4 | 11.0 / 8.0 / 3.0 | 7.9 / 4.5 / 2.6 | 11.6 / 5.3 / 3.6 |
-| render / backward / collision step | 32 / 154 / – | 10–14 / 23–30 / – | 7.2 / 18.5 / 0.9 | 6.6 / 15.2 / 0.8 | 8.4 / 18.8 / 1.0 | 7.6 / 19.0 / 0.9 | 9.0 / 24.7 / 1.7 |
+| | before | after (loaded) | session 3, idle | session 6, idle | session 8, idle | session 10, idle | session 11, idle | session 12, idle |
+|---|---|---|---|---|---|---|---|---|
+| total | 370 s | 61–77 s | 53.2 s | 46.6 s | 60.3 s | 51.2 s | 67.3 s | 52.6 s |
+| global / body / garments stages | 16 / 29 / 314 | 6–7 / 6–13 / 42–46 | 4.4 / 7.1 / 35.7 | 3.4 / 6.2 / 32.6 | 4.5 / 8.2 / 41.3 | 4.0 / 8.5 / 34.9 | 5.0 / 9.3 / 46.0 | 2.8 / 5.1 / 38.1 |
+| marching cubes / skinning MLPs / SDF | 61 / 38 / 33 | 9–10 / 11–15 / 0.6–0.8 | 8.2 / 8.9 / 0.6 | 8.1 / 6.2 / 2.4 | 11.0 / 8.0 / 3.0 | 7.9 / 4.5 / 2.6 | 11.6 / 5.3 / 3.6 | 12.3 / 5.5 / 3.3 |
+| render / backward / collision step | 32 / 154 / – | 10–14 / 23–30 / – | 7.2 / 18.5 / 0.9 | 6.6 / 15.2 / 0.8 | 8.4 / 18.8 / 1.0 | 7.6 / 19.0 / 0.9 | 9.0 / 24.7 / 1.7 | 7.7 / 14.0 / 1.5 |
 
 (The idle columns are ``benchmarks/fit.py --repeats 3``, median, on the example remade in
 session 3 with nothing else running; the closest-vertex baseline took 60.3 s, 46.2 s, 64.6 s
@@ -51,7 +51,13 @@ against 0.77 / 0.83 / 0.95 before). In the same session, with
 8.9 s). Session 11 ran on a slower machine: session 10's code (commit c71b58a) took 64.4 s there
 (47.5 s on session 10's), the closest-vertex baseline 61.7 s (46.7 s); its own column adds the
 union-volume collision step on the written meshes (collision 1.0 → 1.7 s) and the wide keypoint
-start (no cost). The ghost-free session-4 SDFs give smaller shells, the likely reason for the faster
+start (no cost). Session 12's column is the median of 3 fits run interleaved with 3 of session
+11's code (commit cdb875a, a worktree beside): 52.6 s against 56.2 s (48.9 / 52.6 / 62.5 against
+55.5 / 56.2 / 67.7 s pair by pair, ratio 0.88–0.94; the machine's speed drifted by ±15 % over the
+session, the same code took 56–71 s), from the gradient pass's one silhouette sample per pixel
+(``grad_spp``: backward 20.6 → 14.0 s, global + body stages 11.5 → 7.9 s); IoU body / upper / lower
+0.810 / 0.815 / 0.943 (session 11's code 0.805 / 0.816 / 0.946). Rendering the garments
+two-sided while fitting would add ~75 ms per render and backward (``two_sided_garments``). The ghost-free session-4 SDFs give smaller shells, the likely reason for the faster
 extractions. Session 5 adds the latent search, 3.1–3.3 s, whose marching cubes and renders
 are in those rows too. Session 6's surface tracking evaluates f at every garment vertex in the
 forward pass: SDF 0.4 → 2.4 s.)
@@ -204,8 +210,9 @@ class FitConfig:
             (:class:`fitting.render.MeshInput`: where a draped shell folds, the back of a garment
             shows as the garment instead of a black hole; 0.5–5.4 % of a fitted garment's pixels
             on eval-synthetic items, session 12). The final render (report IoU, masks.png) is
-            always two-sided. Off: the back copies cost ~75 ms per render and backward (fit
-            64.7 s against 60–61 s), and on the 5 eval-synthetic items with the most back faces
+            always two-sided. Off: the back copies cost ~75 ms per render and backward (with them,
+            ``benchmarks/fit.py`` interleaved with session 11's code took 64.7 s against its 64.2 s;
+            without, 52.6 s against 56.2 s in a later window), and on the 5 eval-synthetic items with the most back faces
             (``--items 1,8,14,17,19 --variants ours_gt_body``) two-sided fits gave the same mean
             IoU (0.870) and CD 7.82 against 7.88 ×1e-4. (Default: False)
         lazy_sdf: evaluate the garment SDF only in the backward pass and only at vertices whose
