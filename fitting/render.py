@@ -31,7 +31,9 @@ collar, a trouser leg seen from below: single-sheet simulated cloth) and where a
 folds; a segmentation labels those pixels as the garment. ``MeshInput.two_sided`` adds a
 reversed copy of the mesh ``BACK_OFFSET`` behind it (along the vertex normals), in its own
 *back slot* whose ``silhouette_sampling_weight`` is 0: it fills what the front side leaves
-black, takes no silhouette samples from the mesh's own, and carries no gradient. Measured on
+black, takes none of the silhouette samples, and carries no gradient (so it costs a scene update
+of its triangles, ~75 ms per render and backward for two 6k-face garments at 192²; the fit uses it
+for its final masks, not while optimising: ``FitConfig.two_sided_garments``). Measured on
 the 20 items of ``dig eval-synthetic --n 20`` (session 12): one-sided, 2.2 % of the simulated
 garments' visible pixels (up to 13.7 % on a pair of shorts seen from below) were back faces
 rendered as background, and 0.5–5.4 % of the fitted garments'.
