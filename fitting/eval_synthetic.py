@@ -145,6 +145,9 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
     data_dir, out_dir = Path(data), Path(out)
     if not (data_dir / "index.json").is_file():
         raise FileNotFoundError(f"{data_dir}: no dataset here (index.json missing); run `dig data make`")
+    bad = [k for k in (only or ()) if not 0 <= k < n]
+    if bad:  # before the folder is made: a bad --items leaves nothing behind
+        raise ValueError(f"--items {bad[0]}: outside the {n} items of --n {n} (0 to {n - 1})")
     body = load_body_model("anny")
     overrides = dict(overrides or {})
     cfg = replace(FitConfig(seed=seed, resolution=resolution, latent_search=latent_search,
@@ -169,9 +172,6 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
     camera = Camera(2.0 * resolution, 2.0 * resolution, resolution / 2, resolution / 2, resolution, resolution)
     items = list(enumerate(pick_frames(data_dir, n, seed)))
     if only is not None:
-        bad = [k for k in only if not 0 <= k < n]
-        if bad:
-            raise ValueError(f"--items {bad[0]}: outside the {n} items of --n {n} (0 to {n - 1})")
         items = [items[k] for k in sorted(set(only))]
     results = []
     for k, (seq_id, frame) in tqdm(items, desc="eval-synthetic", unit="item"):

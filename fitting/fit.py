@@ -151,8 +151,9 @@ class FitConfig:
         grad_spp: samples per pixel of its gradient pass (the silhouette samples; see
             :class:`fitting.render.MaskRenderer`), 0: as the primal render (``spp``, ``garment_spp``).
             The backward pass costs per silhouette sample; 1 instead of 4 (global, body) and 2
-            (garments) took ``benchmarks/fit.py`` from 70.3 to 60.8 s (backward 29.7 → 20.3 s,
-            session 12), and on ``dig eval-synthetic --n 20`` (``--set grad_spp=1`` beside
+            (garments): ``benchmarks/fit.py --repeats 1 --skinning learned`` three times,
+            interleaved with session 11's code, 52.6 against 56.2 s median (backward 20.6 → 14.0 s;
+            session 12, see the module doc's speed table), and on ``dig eval-synthetic --n 20`` (``--set grad_spp=1`` beside
             session 11's run, its one-sided targets) the mean IoU of ``ours`` went 0.906 → 0.908 (better
             on 15 of 20 items), centred body MVE 52.3 → 50.4 mm, and ``ours_gt_body`` stayed
             (0.913 / CD 4.71 → 0.913 / 4.73 ×1e-4 on the 15 items run). (Default: 1)

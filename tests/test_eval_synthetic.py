@@ -72,6 +72,9 @@ def test_eval_synthetic_items_fits_only_the_named_items(one_item_data, tiny_weig
     assert item.name == f"001_{seq}_f{frame:03d}" and s["n_items"] == 1
     with pytest.raises(ValueError, match="outside the 2 items"):
         run_eval(2, str(out), str(one_item_data), iters=2, seed=0, resolution=48, variants=("ours_gt_body",), only=(2,))
+    with pytest.raises(ValueError, match="outside the 2 items"):
+        run_eval(2, str(tmp_path / "new"), str(one_item_data), iters=2, seed=0, resolution=48, only=(2,))
+    assert not (tmp_path / "new").exists()  # nothing left behind
     assert _item_numbers("3, 8") == (3, 8) and _item_numbers(None) is None
     with pytest.raises(ValueError, match="item numbers"):
         _item_numbers("eight")
