@@ -67,6 +67,18 @@ def _closest_normal(mesh: wp.uint64, pts: wp.array(dtype=wp.vec3), max_dist: flo
         face[i] = -1
 
 
+@wp.kernel
+def _ray_blocked(mesh: wp.uint64, origin: wp.vec3, pts: wp.array(dtype=wp.vec3), gap: float,
+                 blocked: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    d = pts[i] - origin
+    length = wp.length(d)
+    blocked[i] = 0
+    if length > gap:
+        if wp.mesh_query_ray_anyhit(mesh, origin, d / length, length - gap):
+            blocked[i] = 1
+
+
 @dataclass(frozen=True)
 class ClosestPoints:
     """Result of :meth:`MeshQuery.closest` for N query points (numpy arrays).
@@ -180,6 +192,18 @@ class MeshQuery:
     def contains(self, points, sign: str = "winding") -> np.ndarray:
         """(N,) bool: strictly inside the (closed) mesh."""
         return self.closest(points, sign=sign).sign < 0
+
+    def occluded(self, points, origin=(0.0, 0.0, 0.0), gap: float = 1e-4) -> np.ndarray:
+        """(N,) bool: the segment from ``origin`` (a camera centre) to the point crosses the
+        mesh, i.e. the mesh hides the point from there; hits within ``gap`` of the point
+        do not count (a point on the surface is seen)."""
+        p = _as_points(points)
+        out = wp.zeros(len(p), dtype=wp.int32, device="cpu")
+        if len(p):
+            wp.launch(_ray_blocked, dim=len(p), inputs=[self.mesh.id, wp.vec3(*map(float, origin)),
+                                                        wp.array(p, dtype=wp.vec3, device="cpu"), float(gap)],
+                      outputs=[out], device="cpu")
+        return out.numpy().astype(bool)
 
     def signed_distance_torch(self, points, sign: str = "winding"):
         """Differentiable signed distance of torch points: (N,) tensor, negative inside.

@@ -6,11 +6,15 @@ Held-out (TEST HARD) draped frames are rendered to CIHP label maps + cameras + k
 * ``ours``: body and garment jointly, from a perturbed body initialisation;
 * ``ours_gt_body``: garment only, the ground-truth body fixed;
 * ``baseline``: garment only on the ground-truth body with closest-body-vertex skinning
-  (SMPLicit-style, no learned skinning, no Δx_θ, no collision step).
+  (SMPLicit's draping: no learned skinning, no Δx_θ, no collision step), fitted by our
+  rendered soft IoU — the draping ablation;
+* ``smplicit``: the same draping fitted by SMPLicit's own procedure
+  (:mod:`fitting.smplicit_fit`: canonical points posed by closest-vertex skinning, labelled by
+  the pixel they land on, no rendering) — the paper's image-fitting baseline, Table synthetic.
 
-All three start each garment's z with the fit's latent search (the best of the mean code and
+All of them start each garment's z with the fit's latent search (the best of the mean code and
 the family mean codes, :meth:`fitting.fit.Fitter.choose_latents`), so the comparison is
-between the draping models, not between starting points.
+between the draping models and the losses, not between starting points.
 
 Per fit: CD (×10⁻⁴ m²) and NC (%) of the posed garment against the simulated one, IR (%) of
 the garment inside the fitted body, body MVE (mm) and the per-class IoU. The ``truth`` row is
@@ -51,7 +55,8 @@ is the mean of the body's and the garment's.
 
 Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks
-(so removing a variant's entry from an item's ``results.json`` redoes just that fit).
+(so removing a variant's entry from an item's ``results.json`` redoes just that fit, and
+``--variants smplicit`` adds that column to a folder fitted before it existed).
 """
 from __future__ import annotations
 
@@ -62,7 +67,7 @@ from pathlib import Path
 
 import numpy as np
 
-VARIANTS = ("ours", "ours_gt_body", "baseline")
+VARIANTS = ("ours", "ours_gt_body", "baseline", "smplicit")
 
 
 def _atomic_json(path: Path, obj) -> None:
@@ -112,9 +117,39 @@ def evaluate_fit(out_dir: Path, truth: dict, garment: str, body) -> dict:
     if (out_dir / f"{garment}.obj").exists():
         gv, gf = load_obj(out_dir / f"{garment}.obj")
         res["cd_1e4"] = 1e4 * chamfer_distance(gv, gf, gt_v, gt_f, count=20000)
+        res["cd_centred_1e4"] = centred_cd(gv, gf, bv, truth, garment)
         res["nc"] = normal_consistency(gv, gf, gt_v, gt_f, count=20000)
         res["ir"] = interpenetration_ratio(gv, gf, bv, body.faces.numpy())
     return res
+
+
+def centred_cd(gv, gf, bv, truth: dict, garment: str) -> float:
+    """CD (×1e-4) of a fitted garment moved by the offset between the ground-truth and the fitted
+    body's vertex centroids: the garment's error apart from where the body stands (one view
+    leaves the depth loose: ``ours``' uncentred body MVE is ~150 mm, centred ~50)."""
+    from dig_models.metrics import chamfer_distance
+
+    shift = np.asarray(truth["body_vertices"], np.float64).mean(0) - np.asarray(bv, np.float64).mean(0)
+    return 1e4 * chamfer_distance(np.asarray(gv, np.float64) + shift, gf, truth[f"{garment}_vertices"],
+                                  truth[f"{garment}_faces"], count=20000)
+
+
+def _backfill_centred_cd(item: Path, rec: dict) -> bool:
+    """Add ``cd_centred_1e4`` to the variants of an item fitted before it existed; True if any."""
+    from data.formats.mesh import load_obj
+
+    g, changed = rec["garment"], False
+    truth = None
+    for v in VARIANTS:
+        r = rec.get(v)
+        if not r or "cd_1e4" not in r or "cd_centred_1e4" in r or not (item / f"fit_{v}" / f"{g}.obj").is_file():
+            continue
+        truth = truth if truth is not None else dict(np.load(item / "truth.npz"))
+        gv, gf = load_obj(item / f"fit_{v}" / f"{g}.obj")
+        bv, _ = load_obj(item / f"fit_{v}" / "body.obj")
+        r["cd_centred_1e4"] = centred_cd(gv, gf, bv, truth, g)
+        changed = True
+    return changed
 
 
 def truth_metrics(truth: dict, garment: str, body) -> dict:
@@ -183,6 +218,8 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
             if "truth" not in rec:  # folders written before the truth row
                 rec["truth"] = truth_metrics(dict(np.load(item / "truth.npz")), rec["garment"], body)
                 _atomic_json(done, rec)
+            if _backfill_centred_cd(item, rec):  # ... or before the centred CD
+                _atomic_json(done, rec)
             results.append(rec)
             continue
         seq = load_sequence(data_dir / seq_id)
@@ -205,12 +242,15 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
                                  keypoints=str(item / "keypoints.json") if variant == "ours" else None,
                                  body_init=str(item / init), garments=garment)
             vcfg = cfg if variant == "ours" else replace(cfg, optimise_body=False)
-            if variant == "baseline":  # SMPLicit has no collision step
+            if variant in ("baseline", "smplicit"):  # SMPLicit has no collision step
                 vcfg = replace(vcfg, collision_margin=0.0)
+            if variant == "smplicit":
+                vcfg = replace(vcfg, garment_loss="smplicit")
             fit_dir = item / f"fit_{variant}"
-            run_fit(inputs, str(fit_dir), vcfg, skinning="closest" if variant == "baseline" else "learned",
+            run_fit(inputs, str(fit_dir), vcfg, skinning="learned" if variant.startswith("ours") else "closest",
                     show_progress=False)
             rec[variant] = evaluate_fit(fit_dir, truth, garment, body)
+        _backfill_centred_cd(item, rec)  # the variants fitted before the centred CD existed
         from dig_models.metrics import mean_vertex_error
 
         init = json.loads((item / "init_perturbed.json").read_text())
@@ -235,7 +275,7 @@ def summarise(results: list[dict]) -> dict:
             if not rows:
                 continue
             d = {}
-            for key in ("cd_1e4", "nc", "ir", "mve_mm", "mve_centred_mm", "seconds"):
+            for key in ("cd_1e4", "cd_centred_1e4", "nc", "ir", "mve_mm", "mve_centred_mm", "seconds"):
                 vals = [r[key] for r in rows if r.get(key) is not None]
                 if vals:
                     d[key] = float(np.mean(vals))
@@ -252,15 +292,18 @@ def summarise(results: list[dict]) -> dict:
 
 def table_markdown(summary: dict, n: int) -> str:
     lines = [f"# dig eval-synthetic ({n} items)", "",
-             "| method / garment | CD (×10⁻⁴) | NC (%) | IR (%) | body MVE (mm) | centred MVE (mm) | mean IoU | s / fit | n |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| method / garment | CD (×10⁻⁴) | centred CD (×10⁻⁴) | NC (%) | IR (%) | body MVE (mm) | centred MVE (mm) "
+             "| mean IoU | s / fit | n |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     fmt = lambda v, p=2: "–" if v is None else f"{v:.{p}f}"  # noqa: E731
     for key, d in summary.items():
         if not isinstance(d, dict):
             continue
-        lines.append(f"| {key} | {fmt(d.get('cd_1e4'))} | {fmt(d.get('nc'), 1)} | {fmt(d.get('ir'))} | "
+        lines.append(f"| {key} | {fmt(d.get('cd_1e4'))} | {fmt(d.get('cd_centred_1e4'))} | {fmt(d.get('nc'), 1)} | {fmt(d.get('ir'))} | "
                      f"{fmt(d.get('mve_mm'), 1)} | {fmt(d.get('mve_centred_mm'), 1)} | {fmt(d.get('mean_iou'), 3)} | {fmt(d.get('seconds'), 1)} | {d['n']} |")
-    lines += ["", "truth: the simulated garment on its own body (only its IR applies).", "",
+    lines += ["", "truth: the simulated garment on its own body (only its IR applies). Centred CD: the garment "
+              "moved by the offset between the true and the fitted body's vertex centroids (= CD when the body is "
+              "the true one).", "",
               f"Initial (perturbed) body MVE: {fmt(summary.get('init_mve_mm'), 1)} mm, centred "
               f"{fmt(summary.get('init_mve_centred_mm'), 1)} mm (both bodies moved to their vertex centroid).", ""]
     return "\n".join(lines)
@@ -320,7 +363,7 @@ def register(sub) -> None:
                    help="fit only these item numbers of the --n picked (e.g. 8 or 3,8), numbered and seeded as "
                         "in the full run: a cheap check of one item")
     p.add_argument("--variants", default=",".join(VARIANTS),
-                   help="fits per item, comma-separated (default all: ours, ours_gt_body, baseline); a rerun "
+                   help="fits per item, comma-separated (default all: ours, ours_gt_body, baseline, smplicit); a rerun "
                         "fits only the variants an item's results.json lacks")
     p.add_argument("--no-latent-search", action="store_true",
                    help="every fit starts z at the mean code (as `dig fit --no-latent-search`), for the A/B")

@@ -243,6 +243,12 @@ class FitConfig:
             Alone, the skinning field's 13,718-way softmax runs 1.3–1.7 s per 10k points on 2
             threads and 2.4 s on 1, but inside a fit (drjit's pool beside it, a loaded machine)
             2 threads made marching cubes + skinning 45 s instead of 20 s. (Default: 1)
+        garment_loss: what the garment stage minimises over z: ``iou``, the rendered soft IoU
+            (the paper's method); ``smplicit``, the SMPLicit fitting procedure
+            (:mod:`fitting.smplicit_fit`: canonical points posed by closest-vertex skinning and
+            labelled by the pixel they land on; no rendering), the paper's image-fitting
+            baseline. ``smplicit`` needs the body fixed (``optimise_body`` False), as SMPLicit
+            fits the garment only. (Default: iou)
         flush_denormals: torch flushes denormal floats (|x| < 1.2e-38) to zero while fitting
             (``torch.set_flush_denormal``, the calling thread, which runs the loop's torch ops on
             ``torch_threads`` = 1; :mod:`dig_models.denormals`). w(x) of 6,000 points took 2.2 s,
@@ -294,8 +300,13 @@ class FitConfig:
     latent_prior_centre: str = "start"
     latent_search_skinning: str = "closest"
     flush_denormals: bool = True
+    garment_loss: str = "iou"
 
     def __post_init__(self):
+        if self.garment_loss not in ("iou", "smplicit"):
+            raise ValueError(f"garment_loss must be 'iou' or 'smplicit', got {self.garment_loss!r}")
+        if self.garment_loss == "smplicit" and self.optimise_body:
+            raise ValueError("garment_loss='smplicit' fits the garments on a fixed body: set optimise_body=False")
         if self.latent_prior_centre not in ("start", "mean"):
             raise ValueError(f"latent_prior_centre must be 'start' or 'mean', got {self.latent_prior_centre!r}")
         if self.latent_search_skinning not in ("closest", "learned"):
@@ -772,6 +783,29 @@ class Fitter:
         total = sum(terms.values())
         return total, {k: float(v.detach()) for k, v in terms.items()}
 
+    def smplicit_loss(self, i: int) -> tuple[torch.Tensor, dict[str, float]]:
+        """The garment stage's loss with ``garment_loss='smplicit'`` (:mod:`fitting.smplicit_fit`):
+        SMPLicit's point loss per garment plus the latent regulariser; no rendering."""
+        from fitting.smplicit_fit import SmplicitTargets
+
+        t = time.perf_counter()
+        if i == 0 or not hasattr(self, "_smplicit"):
+            p = self.params
+            with torch.no_grad():
+                out = self.body(p.betas, p.pose, p.transl)
+            self._smplicit = {name: SmplicitTargets(self.body, p.betas.detach(), out, name, LABEL_OF[name], self.target,
+                                                    self.camera.project, self._to_camera, seed=self.config.seed)
+                              for name in self.garments}
+            logger.info("smplicit points: %s", {k: v.stats for k, v in self._smplicit.items()})
+        terms = {}
+        for name, g in self.garments.items():
+            terms[f"smplicit_{name}"] = self._smplicit[name].loss(g.model.sdf, g.z)
+            centre = g.model.mean_latent if g.z_prior is None else g.z_prior
+            terms[f"latent_{name}"] = self.config.w_latent * ((g.z - centre) ** 2).sum()
+        total = sum(terms.values())
+        self.timing["sdf"] += time.perf_counter() - t
+        return total, {k: float(v.detach()) for k, v in terms.items()}
+
     def _optimizer(self, stage: str) -> torch.optim.Optimizer:
         c, p = self.config, self.params
         if not c.optimise_body:
@@ -830,13 +864,16 @@ class Fitter:
                 if final != 1.0:
                     for grp, lr in zip(opt.param_groups, base_lrs):
                         grp["lr"] = lr * cosine_factor(i, n, final)
-                if stage == "garments":
-                    self._level_now = self.fine_level if i >= n - c.fine_iters else self.garment_level
-                    if i % c.reextract_every == 0:
-                        for g in self.garments.values():
-                            self._extract(g)
-                out, posed, masks = self.render_all(stage, it_global)
-                total, terms = self.loss(stage, out, masks, posed)
+                if stage == "garments" and c.garment_loss == "smplicit":
+                    total, terms = self.smplicit_loss(i)
+                else:
+                    if stage == "garments":
+                        self._level_now = self.fine_level if i >= n - c.fine_iters else self.garment_level
+                        if i % c.reextract_every == 0:
+                            for g in self.garments.values():
+                                self._extract(g)
+                    out, posed, masks = self.render_all(stage, it_global)
+                    total, terms = self.loss(stage, out, masks, posed)
                 opt.zero_grad()
                 t = time.perf_counter()
                 total.backward()

@@ -31,6 +31,7 @@ def test_eval_synthetic_fits_and_fills_in_missing_variants(one_item_data, tiny_w
     r = rec["ours_gt_body"]
     assert r["mve_mm"] == pytest.approx(0.0, abs=1e-3) and r["mve_centred_mm"] == pytest.approx(0.0, abs=1e-3)
     assert np.isfinite(r["cd_1e4"]) and 0.0 <= r["ir"] <= 100.0 and set(r["iou"]) == {"body", "upper"}
+    assert r["cd_centred_1e4"] == pytest.approx(r["cd_1e4"], rel=1e-4)  # the true body: nothing to centre
     assert rec["init_mve_mm"] > rec["init_mve_centred_mm"] > 0.0  # the perturbed start, raw and centred
     # the truth row: the simulated garment's IR on its own body, by the same metric code
     from dig_models.metrics import interpenetration_ratio
@@ -38,12 +39,23 @@ def test_eval_synthetic_fits_and_fills_in_missing_variants(one_item_data, tiny_w
     assert rec["truth"]["ir"] == pytest.approx(interpenetration_ratio(t["upper_vertices"], t["upper_faces"],
                                                                       t["body_vertices"], anny_body.faces.numpy()))
     before = (item / "fit_ours_gt_body" / "report.json").stat().st_mtime_ns
-    s = run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48, variants=("ours_gt_body", "baseline"))
+    del rec["ours_gt_body"]["cd_centred_1e4"]  # as in a folder fitted before the centred CD
+    (item / "results.json").write_text(json.dumps(rec))
+    s = run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48,
+                 variants=("ours_gt_body", "baseline", "smplicit"))
     rec2 = json.loads((item / "results.json").read_text())
+    assert rec2["ours_gt_body"]["cd_centred_1e4"] == pytest.approx(rec2["ours_gt_body"]["cd_1e4"], rel=1e-4)
+    del rec2["ours_gt_body"]["cd_centred_1e4"]
     assert rec2["ours_gt_body"] == rec["ours_gt_body"] and "baseline" in rec2
+    # the SMPLicit procedure: body fixed at the truth, closest-vertex draping, no collision step
+    sm = json.loads((item / "fit_smplicit" / "report.json").read_text())
+    assert rec2["smplicit"]["mve_mm"] == pytest.approx(0.0, abs=1e-3) and np.isfinite(rec2["smplicit"]["cd_1e4"])
+    assert sm["config"]["garment_loss"] == "smplicit" and sm["skinning"] == "closest"
+    assert sm["config"]["collision_margin"] == 0.0 and "smplicit_upper" in sm["final_losses"]
     assert (item / "fit_ours_gt_body" / "report.json").stat().st_mtime_ns == before  # not fitted again
     md = table_markdown(s, 1)
-    assert "| baseline/upper |" in md and "| truth/upper |" in md and "centred MVE" in md
+    assert "| baseline/upper |" in md and "| smplicit/upper |" in md and "| truth/upper |" in md
+    assert "centred MVE" in md and "centred CD" in md
     # a folder fitted with the latent search is not resumed without it (the items would mix)
     with pytest.raises(ValueError, match="latent_search=True"):
         run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48, latent_search=False)

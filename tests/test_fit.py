@@ -294,3 +294,52 @@ def test_keypoint_sigma_schedule():
     assert all(a > b for a, b in zip(s, s[1:]))
     assert s[40] == pytest.approx(0.2 * 0.1 ** (40 / 81))      # geometric over both stages
     assert _keypoint_sigma_schedule(c, "garments", 0, 30, 52) == 0.02
+
+
+def test_smplicit_procedure_recovers_a_sphere_garment(anny_body, monkeypatch):
+    """The SMPLicit fitting baseline (fitting/smplicit_fit.py) on a sphere garment of radius
+    0.35 + z₀ (z₀ = −0.05: 19 cm around the chest, inside the sampled band): its point loss is
+    lowest at the rendered z₀, and a body-fixed fit with ``garment_loss='smplicit'`` moves z₀
+    from 0.03 most of the way there, without rendering."""
+    from dig_models.garment_model import GarmentModel
+    from dig_models.meshing import MeshingConfig
+    from dig_models.skinning import closest_vertex_skinning
+    from fitting import smplicit_fit
+    from fitting.smplicit_fit import SmplicitTargets
+
+    monkeypatch.setattr(smplicit_fit, "POOL_SIZE", 1_000_000)
+    gm = GarmentModel("upper", _SphereSDF(GarmentSDFConfig(width=8)), torch.zeros(1, 12), None, {"sdf": {}})
+    pose, transl = upright()
+    betas = torch.zeros(1, anny_body.num_betas)
+    z_true = torch.zeros(12)
+    z_true[0] = -0.05
+    with torch.no_grad():
+        out = anny_body(betas, pose, transl)
+        mesh = gm.canonical_mesh(z_true, MeshingConfig(33, 17))
+        posed = closest_vertex_skinning(anny_body, mesh.vertices, betas, out)[0]
+    target = MaskRenderer(CAM, 3, 4).render_target(
+        [MeshInput(out.vertices[0], anny_body.faces, 0), MeshInput(posed, mesh.faces, 1)], spp=32)
+    t = SmplicitTargets(anny_body, betas, out, "upper", 1, target, CAM.project, lambda v: v, seed=0)
+    assert t.stats["positive_pixels"] > 0.9 * t.stats["garment_pixels"] > 100 and t.stats["negative_points"] > 1000
+
+    def mean_loss(z0):
+        z = torch.zeros(12)
+        z[0] = z0
+        with torch.no_grad():
+            return float(np.mean([float(t.loss(gm.sdf, z)) for _ in range(4)]))
+
+    losses = {z0: mean_loss(z0) for z0 in (-0.1, -0.05, 0.0, 0.05)}
+    assert min(losses, key=losses.get) == -0.05, losses
+    with pytest.raises(ValueError, match="optimise_body=False"):
+        FitConfig(garment_loss="smplicit")
+    cfg = FitConfig(iters=40, resolution=64, mc_resolution=33, fit_mc_resolution=33, collision_margin=0.0,
+                    optimise_body=False, garment_loss="smplicit", latent_search=False, lr_latent=0.01,
+                    garment_lr_final=1.0, w_latent=0.0)
+    f = Fitter(anny_body, {"upper": gm}, target, CAM, cfg,
+               init={"pose": pose[0].numpy(), "transl": transl[0].numpy(), "betas": betas[0].numpy()})
+    with torch.no_grad():
+        f.garments["upper"].z[0] = 0.03
+    res = f.run()
+    z0 = float(res.garments["upper"].z[0])
+    assert -0.065 < z0 < -0.03, z0
+    assert f.timing["render"] < 1.0 and "smplicit_upper" in f.history[-1]   # only the final render
