@@ -21,37 +21,49 @@ the garment inside the fitted body, body MVE (mm) and the per-class IoU. The ``t
 the IR of the simulated garment on its own body: where the body overlaps itself (thighs pressed
 together) the simulated cloth is inside the other part too, and a fit's IR is read against it.
 
-Figures (session 12, shipped weights, ``dig eval-synthetic --n 20``, 10 upper and 10 lower items,
-run as two halves side by side (``--items 0,...,9`` and ``--items 10,...,19`` into one folder,
-then a rerun that fits nothing and writes the table), 2-core CPU with two to three jobs at a
-time, so s / fit is ~2× an idle machine's). The ``ours`` rows are the session-12 defaults
-(out/eval_s12b, ``--variants ours``); the GT-body and baseline rows were fitted with the garments
-also rendered two-sided while optimising (out/eval_s12, then the default), which measured no
-different (below):
+Figures (session 13, shipped weights, ``dig eval-synthetic --n 20``, 10 upper and 10 lower
+items; out/eval_s13). ``ours``, ``ours_gt_body`` and ``baseline`` are session 12's fits
+(out/eval_s12: the garments also rendered two-sided while optimising, which measured no
+different from today's one-sided default, see below); ``smplicit`` was added to that folder
+(``--variants smplicit``, ~50 s per fit with another job beside it):
 
-| method / garment | CD (×10⁻⁴) | NC (%) | IR (%) | centred body MVE (mm) | mean IoU | s / fit |
+| method / garment | CD (×10⁻⁴) | centred CD | NC (%) | IR (%) | centred body MVE (mm) | mean IoU |
 |---|---|---|---|---|---|---|
-| ours / upper | 571.8 | 73.2 | 0.49 | 53.4 | 0.916 | 96.8 |
-| ours / lower | 162.2 | 71.5 | 0.44 | 47.2 | 0.901 | 80.9 |
-| ours, GT body / upper | 5.13 | 85.7 | 0.65 | – | 0.906 | 96.6 |
-| ours, GT body / lower | 5.15 | 84.4 | 0.65 | – | 0.920 | 87.3 |
-| baseline / upper | 8.68 | 83.3 | 4.34 | – | 0.889 | 87.3 |
-| baseline / lower | 8.54 | 83.1 | 5.61 | – | 0.882 | 78.6 |
-| simulation / upper, lower | – | – | 2.52, 1.66 | – | – | – |
+| ours / upper | 635.4 | 16.47 | 73.0 | 0.69 | 51.7 | 0.916 |
+| ours / lower | 168.0 | 15.89 | 72.1 | 0.59 | 49.3 | 0.902 |
+| ours, GT body / upper | 5.13 | 5.13 | 85.7 | 0.65 | – | 0.906 |
+| ours, GT body / lower | 5.15 | 5.15 | 84.4 | 0.65 | – | 0.920 |
+| closest-vertex draping, our loss / upper | 8.68 | 8.68 | 83.3 | 4.34 | – | 0.889 |
+| closest-vertex draping, our loss / lower | 8.54 | 8.54 | 83.1 | 5.61 | – | 0.882 |
+| SMPLicit procedure / upper | 7.35 | 7.35 | 83.3 | 3.71 | – | 0.877 |
+| SMPLicit procedure / lower | 8.75 | 8.75 | 82.6 | 2.05 | – | 0.863 |
+| simulation / upper, lower | – | – | – | 2.52, 1.66 | – | – |
 
-The perturbed initialisation's centred MVE is 175.1 mm (−70 % / −73 % after the fit). Session 12
-renders the label maps' garments two-sided (:mod:`fitting.render`; one-sided, 2.2 % of the
-simulated garments' visible pixels were back faces labelled background) and takes one
-silhouette sample per pixel in the gradient pass (``FitConfig.grad_spp``). Against session 11
-(out/eval_s11_ks01, one-sided targets; ``benchmarks/compare_eval.py``): ours mean IoU
-0.911 / 0.900 → 0.916 / 0.901 (better on 13 of 20 items), centred MVE 55.6 / 49.0 → 53.4 / 47.2 mm,
-GT-body CD 5.26 / 5.23 → 5.13 / 5.15 (better on 17 of 20), baseline CD 8.74 / 8.39 → 8.68 / 8.54.
-``ours`` optimised two-sided (out/eval_s12) against one-sided (out/eval_s12b): mean IoU 0.909 /
-0.908 (10 of 20 each way), IR 0.64 / 0.47 %; GT body on the 5 items with the most back faces
-(``--items 1,8,14,17,19 --set two_sided_garments=False``): mean IoU 0.870 both, CD 7.82 / 7.88.
-``ours``' CD is taken in the camera frame and is dominated by the body's depth, which one view
-does not fix (the uncentred MVE is 152 / 129 mm); the GT-body rows measure the garment. Mean IoU
-is the mean of the body's and the garment's.
+Ours with the true body against the SMPLicit procedure: CD 1.43× / 1.70× lower (means; median
+of the per-item ratios 1.51× / 1.91×), better on 17 of 20 items (7 / 10 upper, all 10 lower);
+the paper's Table synthetic has 4.0× / 2.0×. The two baselines are alike (CD 7.35 / 8.75
+against 8.68 / 8.54, and the same median ratios): with the draping fixed, SMPLicit's point loss
+and our rendered soft IoU recover z about equally well, at a lower garment IoU (0.81 against
+0.87 on the garment class alone). What the paper's 4× also measures — SMPLicit's own garment
+model, trained on other data — is not here: every variant shares our SDF, its latent space and
+the latent search. ``ours``' centred CD (the garment moved with the body's centroid error) is
+3× the GT-body one: the body's pose error (centred MVE ~50 mm) is what a fit from one image
+loses most garment accuracy to. ``ours``' uncentred CD is dominated by the body's depth, which
+one view does not fix (uncentred MVE 151 / 118 mm).
+
+Session 12 (out/eval_s12b, the session-12 defaults, ``--variants ours``): ours mean IoU 0.916 /
+0.901, CD 571.8 / 162.2, IR 0.49 / 0.44 %, centred MVE 53.4 / 47.2 mm (the perturbed
+initialisation's centred MVE is 175.1 mm: −70 % / −73 %). Session 12 renders the label maps'
+garments two-sided (:mod:`fitting.render`; one-sided, 2.2 % of the simulated garments' visible
+pixels were back faces labelled background) and takes one silhouette sample per pixel in the
+gradient pass (``FitConfig.grad_spp``). Against session 11 (out/eval_s11_ks01, one-sided
+targets; ``benchmarks/compare_eval.py``): ours mean IoU 0.911 / 0.900 → 0.916 / 0.901 (better
+on 13 of 20 items), centred MVE 55.6 / 49.0 → 53.4 / 47.2 mm, GT-body CD 5.26 / 5.23 → 5.13 /
+5.15 (better on 17 of 20), baseline CD 8.74 / 8.39 → 8.68 / 8.54. ``ours`` optimised two-sided
+(out/eval_s12) against one-sided (out/eval_s12b): mean IoU 0.909 / 0.908 (10 of 20 each way),
+IR 0.64 / 0.47 %; GT body on the 5 items with the most back faces (``--items 1,8,14,17,19
+--set two_sided_garments=False``): mean IoU 0.870 both, CD 7.82 / 7.88. Mean IoU is the mean of
+the body's and the garment's.
 
 Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks
