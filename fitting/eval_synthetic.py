@@ -43,8 +43,8 @@ Ours with the true body against the SMPLicit procedure: CD 1.43× / 1.70× lower
 of the per-item ratios 1.51× / 1.91×), better on 17 of 20 items (7 / 10 upper, all 10 lower);
 the paper's Table synthetic has 4.0× / 2.0×. The two baselines are alike (CD 7.35 / 8.75
 against 8.68 / 8.54, and the same median ratios): with the draping fixed, SMPLicit's point loss
-and our rendered soft IoU recover z about equally well, at a lower garment IoU (0.81 against
-0.87 on the garment class alone). What the paper's 4× also measures — SMPLicit's own garment
+and our rendered soft IoU recover z about equally well, at a lower garment IoU (0.80 against
+0.87 for ours with the GT body, on the garment class alone). What the paper's 4× also measures — SMPLicit's own garment
 model, trained on other data — is not here: every variant shares our SDF, its latent space and
 the latent search. ``ours``' centred CD (the garment moved with the body's centroid error) is
 3× the GT-body one: the body's pose error (centred MVE ~50 mm) is what a fit from one image
