@@ -1,7 +1,7 @@
 """Write the garment models' MODEL_CARD.md from what the training runs and `dig eval models` recorded.
 
     python -m dig_models.model_card --data datasets/dig_default --eval runs/eval_s2 \
-        --runs runs/sdf_upper_full runs/blend_upper runs/deform_upper ... [--out DIR/MODEL_CARD.md]
+        --runs runs/sdf_upper_full runs/blend_upper runs/deform_upper ... [--from-weights] [--out DIR/MODEL_CARD.md]
 
 Every figure in the card is read from a file a command wrote (``summary.json`` of each run
 folder, ``eval_models.json``, the dataset's ``meta.json``); nothing is typed in by hand.
@@ -45,6 +45,10 @@ def run_line(run_dir: Path) -> str | None:
     if s.get("stage") == "ensemble":
         return (f"- `{s.get('command', '?')}` — Δx_θ is the mean of the {len(s['members'])} members' networks "
                 f"(trained on {' and '.join(str(g) for g in s.get('garments', []))} garments; same w(x)) → `{s.get('out', '?')}`")
+    return _summary_line(s, s.get("out", "?"))
+
+
+def _summary_line(s: dict, out: str) -> str:
     extra = [f"{s.get('garments')} garments"]
     if "train_frames" in s:
         extra.append(f"{s['train_frames']} train frames")
@@ -53,10 +57,39 @@ def run_line(run_dir: Path) -> str | None:
     fin = ", ".join(f"{k} {v:.4g}" for k, v in s.get("final", {}).items())
     done = "complete" if s.get("complete", True) else "stopped early"
     return (f"- `{s.get('command', '?')}` — {', '.join(extra)}; {s['steps']} steps ({done}) in "
-            f"{s['seconds'] / 60:.1f} min on 1 thread of a 2-core CPU; last batch: {fin} → `{s.get('out', '?')}`")
+            f"{s['seconds'] / 60:.1f} min on 1 thread of a 2-core CPU; last batch: {fin} → `{out}`")
 
 
-def build(data_dir: Path, eval_dir: Path, runs: list[Path], weights: Path = SHIPPED, notes: str = "") -> str:
+def weight_lines(weights: Path) -> list[str]:
+    """Training lines read from the shipped files' own metadata (the ``training`` record each
+    training command stores in the file it writes): the card's source when the run folders
+    are gone (a new machine holds only the repository)."""
+    import json as _json
+
+    from safetensors import safe_open
+
+    lines = []
+    for f in sorted(weights.glob("*.safetensors")):
+        with safe_open(str(f), "pt") as st:
+            meta = _json.loads((st.metadata() or {}).get("dig", "{}"))
+        t = meta.get("training", {})
+        if meta.get("kind") == "sdf" and "command" in t:
+            lines.append(_summary_line(t, f.name))
+            continue
+        for stage in ("blend", "deform"):
+            if isinstance(t.get(stage), dict) and "command" in t[stage]:
+                lines.append(_summary_line(t[stage], f.name + (" (its w(x))" if stage == "blend" else "")))
+        members = t.get("ensemble") or []
+        for k, m in enumerate(members):
+            lines.append(_summary_line(m, f"{f.name} (Δx_θ member {k + 1} of {len(members)})"))
+        if members:
+            lines.append(f"- `dig train ensemble --garment {meta.get('garment_class')} --members ...` — Δx_θ of "
+                         f"`{f.name}` is the mean of the {len(members)} members' networks (same w(x))")
+    return lines
+
+
+def build(data_dir: Path, eval_dir: Path, runs: list[Path], weights: Path = SHIPPED, notes: str = "",
+          from_weights: bool = False) -> str:
     from dig_models.eval_models import markdown
 
     lines = ["# Garment models (DIG): SDF auto-decoders and skinning models, `upper` and `lower`", "",
@@ -76,6 +109,8 @@ def build(data_dir: Path, eval_dir: Path, runs: list[Path], weights: Path = SHIP
               "motions)."]
     lines += ["", "## How they were trained (exact commands)", ""]
     lines += [ln for ln in (run_line(r) for r in runs) if ln]
+    if from_weights:
+        lines += weight_lines(weights)
     lines += ["", "Runs checkpoint into their run folder (`checkpoint.pt`); `--resume` continues an interrupted "
               "run (a resumed run keeps the LR schedule of its first call, so resume with the same arguments).", ""]
     if notes:
@@ -94,10 +129,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval", required=True, type=Path, help="folder with eval_models.json")
     p.add_argument("--runs", nargs="+", type=Path, default=[], help="run folders (summary.json), in training order")
     p.add_argument("--weights", type=Path, default=SHIPPED)
+    p.add_argument("--from-weights", action="store_true",
+                   help="also list the training recorded in the weight files' metadata (when run folders are gone)")
     p.add_argument("--notes", default="", help="a paragraph of notes")
     p.add_argument("--out", type=Path, default=SHIPPED / "MODEL_CARD.md")
     a = p.parse_args(argv)
-    text = build(a.data, a.eval, a.runs, a.weights, a.notes)
+    text = build(a.data, a.eval, a.runs, a.weights, a.notes, a.from_weights)
     tmp = a.out.with_name(a.out.name + ".tmp")
     tmp.write_text(text)
     tmp.replace(a.out)

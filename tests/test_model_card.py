@@ -1,0 +1,28 @@
+"""The model card's training section from the weight files' own records (run folders gone)."""
+import torch
+
+from dig_models.garment_model import save_sdf, save_skinning
+from dig_models.model_card import weight_lines
+from dig_models.sdf import GarmentSDF, GarmentSDFConfig
+from dig_models.skinning import GarmentSkinning, SkinningConfig
+
+
+def _summary(command, seconds, **kw):
+    return {"command": command, "garments": 3, "steps": 10, "complete": True, "seconds": seconds,
+            "final": {"loss": 0.5}, **kw}
+
+
+def test_weight_lines_list_every_recorded_training(tmp_path):
+    save_sdf(tmp_path / "upper_sdf.safetensors", GarmentSDF(GarmentSDFConfig(width=8)), torch.zeros(3, 12), "upper",
+             ["a", "b", "c"], extra={"training": _summary("dig train sdf --garment upper", 60.0, variant="full")})
+    sk = GarmentSkinning(SkinningConfig(10, 4, weight_width=8, weight_depth=1, pose_width=8, pose_depth=1))
+    save_skinning(tmp_path / "upper_skinning.safetensors", sk, "upper", extra={"training": {
+        "blend": _summary("dig train blend --garment upper", 120.0, points=99),
+        "ensemble": [_summary("dig train deform --garment upper --seed 0", 600.0, train_frames=40),
+                     _summary("dig train deform --garment upper --seed 1", 1200.0, train_frames=50)]}})
+    lines = weight_lines(tmp_path)
+    assert len(lines) == 5
+    assert lines[0].startswith("- `dig train sdf --garment upper`") and "1.0 min" in lines[0] and "upper_sdf" in lines[0]
+    assert "99 target points" in lines[1] and "(its w(x))" in lines[1]
+    assert "member 1 of 2" in lines[2] and "40 train frames" in lines[2] and "20.0 min" in lines[3]
+    assert "mean of the 2 members" in lines[4]
