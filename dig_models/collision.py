@@ -29,7 +29,8 @@ Measured with the shipped weights (session 11, ``dig eval models --tables deform
 --max-frames 4 --max-garments 12``; upper / lower IR %, one push → union push): TEST EASY (12
 train garments × 4 frames) 1.43 → 1.05 / 0.51 → 0.38, TEST HARD (8 × 4) 0.94 → 0.67 / 0.65 →
 0.39, ED within 0.1 mm. On ``dig eval-synthetic --n 20`` the GT-body fits' IR went 1.26 / 1.26 →
-0.65 / 0.70 %. The face pass is worth ~0.1 % (TEST EASY upper 1.16 without it); lifting deeper
+0.65 / 0.70 %. With 24 train garments per class (session 13, ``--max-garments 24``, the model
+card's tables): TEST EASY 1.28 → 0.85 / 0.84 → 0.60, TEST HARD 0.94 → 0.67 / 0.65 → 0.39. The face pass is worth ~0.1 % (TEST EASY upper 1.16 without it); lifting deeper
 centroids too (3 cm instead of 1 cm) gave 1.21 %: those are faces bridging an overlap.
 """
 from __future__ import annotations
