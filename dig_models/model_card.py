@@ -108,9 +108,12 @@ def build(data_dir: Path, eval_dir: Path, runs: list[Path], weights: Path = SHIP
               "10 % (`data.make.easy_split_frames`), TEST HARD the `test_hard` sequences (unseen garments and "
               "motions)."]
     lines += ["", "## How they were trained (exact commands)", ""]
-    lines += [ln for ln in (run_line(r) for r in runs) if ln]
-    if from_weights:
-        lines += weight_lines(weights)
+    listed = [ln for ln in (run_line(r) for r in runs) if ln]
+    if from_weights:  # the shipped files first, then the other runs (ablations)
+        lines += ["The shipped files (from their own records):", ""] + weight_lines(weights)
+        if listed:
+            lines += ["", "Other runs (the ablations of the tables):", ""]
+    lines += listed
     lines += ["", "Runs checkpoint into their run folder (`checkpoint.pt`); `--resume` continues an interrupted "
               "run (a resumed run keeps the LR schedule of its first call, so resume with the same arguments).", ""]
     if notes:
