@@ -82,3 +82,13 @@ def test_vertex_normals_point_outward(sphere):
     n = vertex_normals(s.vertices, s.faces)
     cos = np.einsum("ij,ij->i", n, s.vertices / np.linalg.norm(s.vertices, axis=1, keepdims=True))
     assert cos.min() > 0.999
+
+
+def test_occluded_by_a_sphere(sphere):
+    """From a camera at the origin, a sphere of radius 0.5 centred 3 m away along z hides what
+    is inside or behind it; points in front of it, beside it, or on its near surface are seen."""
+    s = trimesh.creation.icosphere(subdivisions=5, radius=0.5)
+    q = MeshQuery(s.vertices + np.array([0.0, 0.0, 3.0]), s.faces)
+    pts = np.array([[0, 0, 2.4], [0, 0, 2.5], [0, 0, 2.6], [0, 0, 3.0], [0, 0, 3.6], [0.7, 0, 3.6], [0, 0.2, 4.0]])
+    assert q.occluded(pts).tolist() == [False, False, True, True, True, False, True]
+    assert q.occluded(np.zeros((0, 3))).shape == (0,)
