@@ -1,0 +1,59 @@
+"""Where a fit's body error comes from: centred MVE of the ``ours`` fits of an eval-synthetic
+folder, and the same with the true shape β or the true pose θ put in place of the fitted one.
+
+    .venv/bin/python benchmarks/body_error.py out/eval_s12b [--variant ours]
+
+Session 13 on out/eval_s12b (20 items): centred MVE 50.3 mm; with the true β 44.6 mm; with the
+true θ (and translation) 18.6 mm. The pose, not the shape, is what the one-view fit gets wrong,
+at a body IoU of ~0.93 with exact 2D keypoints: out-of-plane limb and torso rotations.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def main() -> int:
+    from dig_models.body import load_body_model
+    from dig_models.metrics import mean_vertex_error
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("eval_dir", type=Path, help="a `dig eval-synthetic` folder")
+    p.add_argument("--variant", default="ours", help="the fit whose body is analysed (default ours)")
+    a = p.parse_args()
+    if not (a.eval_dir / "items").is_dir():
+        print(f"{a.eval_dir}: not a `dig eval-synthetic` folder (no items/)", file=sys.stderr)
+        return 2
+    body = load_body_model("anny")
+    rows = []
+    for item in sorted((a.eval_dir / "items").iterdir()):
+        params = item / f"fit_{a.variant}" / "params.json"
+        if not params.is_file():
+            continue
+        fit = json.loads(params.read_text())["body"]
+        truth = np.load(item / "truth.npz")
+        b, th, tr = (torch.tensor([fit[k]], dtype=torch.float32) for k in ("betas", "pose", "transl"))
+        gb, gth, gtr = (torch.tensor(truth[k], dtype=torch.float32) for k in ("betas", "pose", "transl"))
+        with torch.no_grad():
+            gt = body(gb, gth, gtr).vertices[0]
+            err = [mean_vertex_error(body(*x).vertices[0], gt, centred=True)
+                   for x in ((b, th, tr), (gb, th, tr), (b, gth, gtr))]
+        rows.append(err)
+        print(f"{item.name:44s} centred MVE {err[0]:6.1f} mm | true β {err[1]:6.1f} | true θ {err[2]:6.1f}")
+    if not rows:
+        print(f"{a.eval_dir}: no fit_{a.variant}/params.json under items/", file=sys.stderr)
+        return 2
+    m = np.mean(rows, 0)
+    print(f"mean over {len(rows)} items: centred MVE {m[0]:.1f} mm | with the true β {m[1]:.1f} | with the true θ {m[2]:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
