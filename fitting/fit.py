@@ -490,6 +490,7 @@ class Fitter:
         # re-extractions while fitting: never finer than the final one
         self.fit_meshing = _meshing(min(config.fit_mc_resolution or config.mc_resolution, config.mc_resolution))
         self._body_query = None
+        self._smplicit = None  # garment_loss='smplicit': {garment: SmplicitTargets}, built on first use
         self._collider = None
         if config.collision_margin > 0:
             from dig_models.collision import BodyCollider
@@ -783,13 +784,13 @@ class Fitter:
         total = sum(terms.values())
         return total, {k: float(v.detach()) for k, v in terms.items()}
 
-    def smplicit_loss(self, i: int) -> tuple[torch.Tensor, dict[str, float]]:
+    def smplicit_loss(self) -> tuple[torch.Tensor, dict[str, float]]:
         """The garment stage's loss with ``garment_loss='smplicit'`` (:mod:`fitting.smplicit_fit`):
         SMPLicit's point loss per garment plus the latent regulariser; no rendering."""
         from fitting.smplicit_fit import SmplicitTargets
 
         t = time.perf_counter()
-        if i == 0 or not hasattr(self, "_smplicit"):
+        if self._smplicit is None:  # the point pool, once: the body is fixed
             p = self.params
             with torch.no_grad():
                 out = self.body(p.betas, p.pose, p.transl)
@@ -865,7 +866,7 @@ class Fitter:
                     for grp, lr in zip(opt.param_groups, base_lrs):
                         grp["lr"] = lr * cosine_factor(i, n, final)
                 if stage == "garments" and c.garment_loss == "smplicit":
-                    total, terms = self.smplicit_loss(i)
+                    total, terms = self.smplicit_loss()
                 else:
                     if stage == "garments":
                         self._level_now = self.fine_level if i >= n - c.fine_iters else self.garment_level
