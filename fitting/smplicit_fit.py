@@ -67,7 +67,7 @@ class SmplicitTargets:
         gen = np.random.default_rng(seed)
         with torch.no_grad():
             rest = body.rest_vertices(torch.zeros(1, body.num_betas, dtype=body.dtype))[0]
-            rest_query = MeshQuery(rest, body.faces)
+            rest_query = MeshQuery(rest, body.faces, winding_number=False)  # distances only
             xs, cams = [], []
             for _ in range(POOL_SIZE // CHUNK):   # chunks: closest-vertex skinning weights are (N, J)
                 cube = torch.from_numpy(gen.uniform(-1.0, 1.0, (CHUNK, 3)).astype(np.float32))
@@ -85,7 +85,7 @@ class SmplicitTargets:
         labels = target.reshape(h * w, -1).argmax(-1)
         person = target.reshape(h * w, -1).amax(-1) > 0.5
         lab = torch.where(pix >= 0, torch.where(person[pix.clamp_min(0)], labels[pix.clamp_min(0)], -1), -1)
-        seen = ~torch.from_numpy(MeshQuery(out.vertices[0].detach(), body.faces).occluded(cam))
+        seen = ~torch.from_numpy(MeshQuery(out.vertices[0].detach(), body.faces, winding_number=False).occluded(cam))
         positive = seen & (lab == label)
         negative = seen & (lab != label) & ((lab <= 0) | (pix < 0))   # background, skin, or off the image
         self.points = normalize(x, garment_class)                     # SDF coordinates
