@@ -4,6 +4,9 @@ Held-out (TEST HARD) draped frames are rendered to CIHP label maps + cameras + k
 (:mod:`fitting.synthetic`) and fitted three ways — the analogue of the paper's synthetic table:
 
 * ``ours``: body and garment jointly, from a perturbed body initialisation;
+* ``ours_no_init`` (on request): the same without any body initialisation — what ``dig fit``
+  does with a label map, keypoints and a camera only (the body starts from
+  :func:`fitting.fit.initial_body`);
 * ``ours_gt_body``: garment only, the ground-truth body fixed;
 * ``baseline``: garment only on the ground-truth body with closest-body-vertex skinning
   (SMPLicit's draping: no learned skinning, no Δx_θ, no collision step), fitted by our
@@ -79,7 +82,8 @@ from pathlib import Path
 
 import numpy as np
 
-VARIANTS = ("ours", "ours_gt_body", "baseline", "smplicit")
+VARIANTS = ("ours", "ours_gt_body", "baseline", "smplicit", "ours_no_init")
+DEFAULT_VARIANTS = VARIANTS[:4]  # ours_no_init on request (``--variants``): the issue's table has four
 
 
 def _atomic_json(path: Path, obj) -> None:
@@ -173,7 +177,7 @@ def truth_metrics(truth: dict, garment: str, body) -> dict:
 
 
 def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resolution: int,
-             variants: tuple[str, ...] = VARIANTS, latent_search: bool = True,
+             variants: tuple[str, ...] = DEFAULT_VARIANTS, latent_search: bool = True,
              surface_tracking: bool = True, overrides: dict | None = None,
              only: tuple[int, ...] | None = None) -> dict:
     """Fit and score the first ``n`` picked frames (``only``: just these item numbers of them,
@@ -249,11 +253,12 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
         rec = rec or {"item": item.name, "sequence": seq_id, "frame": frame, "garment": garment}
         rec["truth"] = truth_metrics(truth, garment, body)
         for variant in todo:
-            init = "init_perturbed.json" if variant == "ours" else "init_truth.json"
+            joint = variant in ("ours", "ours_no_init")  # body fitted too, from the keypoints and masks
+            init = {"ours": "init_perturbed.json", "ours_no_init": None}.get(variant, "init_truth.json")
             inputs = read_inputs(str(item / "seg.png"), "cihp", camera=str(item / "camera.json"),
-                                 keypoints=str(item / "keypoints.json") if variant == "ours" else None,
-                                 body_init=str(item / init), garments=garment)
-            vcfg = cfg if variant == "ours" else replace(cfg, optimise_body=False)
+                                 keypoints=str(item / "keypoints.json") if joint else None,
+                                 body_init=str(item / init) if init else None, garments=garment)
+            vcfg = cfg if joint else replace(cfg, optimise_body=False)
             if variant in ("baseline", "smplicit"):  # SMPLicit has no collision step
                 vcfg = replace(vcfg, collision_margin=0.0)
             if variant == "smplicit":
@@ -374,9 +379,10 @@ def register(sub) -> None:
     p.add_argument("--items", metavar="K,K,...",
                    help="fit only these item numbers of the --n picked (e.g. 8 or 3,8), numbered and seeded as "
                         "in the full run: a cheap check of one item")
-    p.add_argument("--variants", default=",".join(VARIANTS),
-                   help="fits per item, comma-separated (default all: ours, ours_gt_body, baseline, smplicit); a rerun "
-                        "fits only the variants an item's results.json lacks")
+    p.add_argument("--variants", default=",".join(DEFAULT_VARIANTS),
+                   help="fits per item, comma-separated (default: ours, ours_gt_body, baseline, smplicit; also "
+                        "ours_no_init: body and garments from the keypoints and masks alone, no body initialisation, "
+                        "as `dig fit` without --body-init); a rerun fits only the variants an item's results.json lacks")
     p.add_argument("--no-latent-search", action="store_true",
                    help="every fit starts z at the mean code (as `dig fit --no-latent-search`), for the A/B")
     p.add_argument("--no-surface-tracking", action="store_true",

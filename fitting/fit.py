@@ -139,6 +139,8 @@ logger = logging.getLogger(__name__)
 STAGES = ("global", "body", "garments")
 REUSE_DISTANCE = 0.01  # metres: skinning inputs are reused within this distance (see _skinning_inputs)
 LABEL_OF = {"body": 0, "upper": 1, "lower": 2}  # render channels
+# keypoints that the global stage (root orientation, translation) fits when global_keypoints='torso'
+TORSO_KEYPOINTS = frozenset({"Neck1", "LeftArm", "RightArm", "Hips", "LeftUpLeg", "RightUpLeg"})
 
 
 @dataclass(frozen=True)
@@ -254,6 +256,9 @@ class FitConfig:
             ``torch_threads`` = 1; :mod:`dig_models.denormals`). w(x) of 6,000 points took 2.2 s,
             flushed 0.94 s; a whole fit 73.0 → 58.9 s on a loaded machine, 56.6 → 51.2 s on an idle
             one (``benchmarks/fit.py``). (Default: True)
+        global_keypoints: the keypoints the ``global`` stage fits: ``torso`` (neck, shoulders,
+            hips: the root is placed by the trunk, as in SMPLify's first stage), ``all``: every
+            keypoint, so limbs still in the rest pose pull the root (see the module doc). (Default: torso)
     """
 
     iters: int = 150
@@ -301,8 +306,11 @@ class FitConfig:
     latent_search_skinning: str = "closest"
     flush_denormals: bool = True
     garment_loss: str = "iou"
+    global_keypoints: str = "torso"
 
     def __post_init__(self):
+        if self.global_keypoints not in ("torso", "all"):
+            raise ValueError(f"global_keypoints must be 'torso' or 'all', got {self.global_keypoints!r}")
         if self.garment_loss not in ("iou", "smplicit"):
             raise ValueError(f"garment_loss must be 'iou' or 'smplicit', got {self.garment_loss!r}")
         if self.garment_loss == "smplicit" and self.optimise_body:
@@ -503,11 +511,17 @@ class Fitter:
         self.timing = {"marching_cubes": 0.0, "skinning_mlps": 0.0, "sdf": 0.0, "body": 0.0, "render": 0.0,
                        "backward": 0.0, "interp": 0.0, "collision": 0.0, "latent_search": 0.0}
         self.progress = progress
-        self._kp_index = None
+        self._kp_names = None
         if keypoints is not None:
-            self._kp_index = torch.tensor([body.joint_index(j) for j in keypoints.joints])
-            self._kp_xy = torch.as_tensor(keypoints.xy, dtype=torch.float32)
-            self._kp_conf = torch.as_tensor(keypoints.confidence, dtype=torch.float32)
+            known = [k for k, j in enumerate(keypoints.joints) if body.has_point(j)]
+            if len(known) < len(keypoints.joints):  # e.g. face and feet keypoints on a body without landmarks
+                logger.info("keypoints the %s body has no point for, ignored: %s", body.name,
+                            ", ".join(j for j in keypoints.joints if not body.has_point(j)))
+            self._kp_names = [keypoints.joints[k] for k in known]
+            self._kp_xy = torch.as_tensor(keypoints.xy[known], dtype=torch.float32)
+            self._kp_conf = torch.as_tensor(keypoints.confidence[known], dtype=torch.float32)
+            torso = torch.tensor([j in TORSO_KEYPOINTS for j in self._kp_names], dtype=torch.float32)
+            self._kp_conf_global = self._kp_conf * torso if config.global_keypoints == "torso" else self._kp_conf
         self._kp_sigma = config.keypoint_sigma
 
     def _level(self, w: int, h: int, spp: int, device: str):
@@ -764,12 +778,13 @@ class Fitter:
             keep = 1.0 - target[..., 1:].amax(-1, keepdim=True)
             person_pred, person_tgt = person_pred * keep, person_tgt * keep
         terms["silhouette"] = c.w_silhouette * soft_iou_loss(person_pred, person_tgt)
-        if self._kp_index is not None and c.w_keypoints > 0:
-            j = self._to_camera(out.joints[0, self._kp_index])
+        if self._kp_names is not None and c.w_keypoints > 0:
+            j = self._to_camera(self.body.points(out, self._kp_names)[0])
             uv = self.camera.project(j)
             d2 = ((uv - self._kp_xy) ** 2).sum(-1) / (self.camera.width ** 2 + self.camera.height ** 2)
             sigma2 = self._kp_sigma ** 2  # Geman-McClure: robust to wrong detections
-            terms["keypoints"] = (c.w_keypoints * (self._kp_conf * d2 * sigma2 / (d2 + sigma2)).sum()
+            conf = self._kp_conf_global if stage == "global" else self._kp_conf
+            terms["keypoints"] = (c.w_keypoints * (conf * d2 * sigma2 / (d2 + sigma2)).sum()
                                   / c.keypoint_sigma ** 2 / len(d2))
         if self.pose_prior is not None and stage != "global":
             terms["pose_prior"] = c.w_pose_prior * self.pose_prior.energy(p.pose).mean()

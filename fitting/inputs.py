@@ -18,6 +18,13 @@ BODY25_TO_CMU = {
     1: "Neck1", 2: "RightArm", 3: "RightForeArm", 4: "RightHand", 5: "LeftArm", 6: "LeftForeArm", 7: "LeftHand",
     8: "Hips", 9: "RightUpLeg", 10: "RightLeg", 11: "RightFoot", 12: "LeftUpLeg", 13: "LeftLeg", 14: "LeftFoot",
 }
+# ... and those that are surface landmarks of the body model (``BodyModel.landmark_names``; Anny's
+# COCO-WholeBody regressor): the face (head orientation) and the feet (foot orientation)
+BODY25_TO_LANDMARK = {
+    0: "nose", 15: "right_eye", 16: "left_eye", 17: "right_ear", 18: "left_ear", 19: "left_big_toe",
+    20: "left_small_toe", 21: "left_heel", 22: "right_big_toe", 23: "right_small_toe", 24: "right_heel",
+}
+BODY25_POINTS = {**BODY25_TO_CMU, **BODY25_TO_LANDMARK}
 
 
 def _read_image(path: Path, what: str):
@@ -94,7 +101,8 @@ def select_person(labels: np.ndarray, instances: np.ndarray | None, person: int 
 
 @dataclass(frozen=True)
 class Keypoints:
-    """2D keypoints of one person: (K, 2) pixels, (K,) confidences, and our joint names."""
+    """2D keypoints of one person: (K, 2) pixels, (K,) confidences, and the names of the body
+    model's points they detect (joints, or surface landmarks such as ``nose``)."""
 
     xy: np.ndarray
     confidence: np.ndarray
@@ -135,8 +143,8 @@ def load_keypoints(path: str | Path, person_mask: np.ndarray | None = None) -> K
         return s
 
     best = max(arrays, key=score)
-    idx = sorted(BODY25_TO_CMU)
-    return Keypoints(xy=best[idx, :2].copy(), confidence=best[idx, 2].copy(), joints=tuple(BODY25_TO_CMU[i] for i in idx))
+    idx = sorted(i for i in BODY25_POINTS if i < len(best))
+    return Keypoints(xy=best[idx, :2].copy(), confidence=best[idx, 2].copy(), joints=tuple(BODY25_POINTS[i] for i in idx))
 
 
 def load_body_init(path: str | Path) -> dict:

@@ -19,7 +19,7 @@ import torch
 
 from dig_models.body import BodyModel, BodyOutput
 from fitting.camera import Camera
-from fitting.inputs import BODY25_TO_CMU
+from fitting.inputs import BODY25_POINTS
 from fitting.render import MaskRenderer, MeshInput
 
 CIHP_UPPER, CIHP_PANTS = 5, 9
@@ -88,13 +88,35 @@ def render_label_map(renderer: MaskRenderer, body: BodyModel, body_vertices: tor
 
 
 def openpose_json(out: BodyOutput, body: BodyModel, camera: Camera, confidence: float = 0.9) -> dict:
-    """BODY_25 keypoints of the body's joints (those DIG maps; the rest are zero)."""
+    """BODY_25 keypoints of the body's joints and surface landmarks (those DIG maps; the rest
+    are zero). Joints are always given, as a detector guesses hidden joints from the limbs; a
+    landmark (nose, eye, ear, toe, heel) only when the camera sees some of the skin it is
+    regressed from, else confidence 0 (OpenPose drops a face turned away)."""
     kp = np.zeros((25, 3))
-    uv = camera.project(out.joints[0]).detach().numpy()
-    for i, name in BODY25_TO_CMU.items():
-        kp[i, :2] = uv[body.joint_index(name)]
-        kp[i, 2] = confidence
+    names = [(i, n) for i, n in BODY25_POINTS.items() if body.has_point(n)]
+    uv = camera.project(body.points(out, [n for _, n in names])[0]).detach().numpy()
+    seen = _landmarks_seen(out, body)
+    for (i, name), p in zip(names, uv):
+        kp[i, :2] = p
+        kp[i, 2] = confidence if seen.get(name, True) else 0.0
     return {"version": 1.3, "people": [{"person_id": [-1], "pose_keypoints_2d": kp.ravel().round(3).tolist()}]}
+
+
+def _landmarks_seen(out: BodyOutput, body: BodyModel) -> dict[str, bool]:
+    """{landmark: whether a vertex it is regressed from faces the camera (at the origin) unhidden}."""
+    if not body.landmark_names:
+        return {}
+    from data.mesh_queries import MeshQuery
+
+    v = out.vertices[0].detach().cpu().double().numpy()
+    q = MeshQuery(v, body.faces.cpu().numpy(), winding_number=False)
+    w = body.landmark_weights.detach().cpu().numpy()
+    used = np.flatnonzero((w > 0).any(0))
+    # a vertex nudged 2 mm towards the camera is seen when no triangle lies between it and the camera
+    p = v[used] * (1.0 - 0.002 / np.linalg.norm(v[used], axis=1, keepdims=True))
+    visible = np.zeros(len(v), bool)
+    visible[used] = ~q.occluded(p, gap=1e-4)
+    return {n: bool(visible[w[k] > 0].any()) for k, n in enumerate(body.landmark_names)}
 
 
 def render_frame(body: BodyModel, betas: torch.Tensor, pose: torch.Tensor, transl: torch.Tensor,

@@ -31,6 +31,27 @@ def test_shapes_and_canonical_pose(anny_body):
     assert feet[0, 0] > 0.25 and feet[1, 0] < -0.25
 
 
+def test_surface_landmarks(anny_body):
+    """Face and foot landmarks (Anny's COCO-WholeBody regressor) sit where OpenPose puts them,
+    follow the pose, and points() returns joints and landmarks in the asked order."""
+    b = anny_body
+    assert b.landmark_weights.shape == (11, b.num_vertices)
+    assert torch.allclose(b.landmark_weights.sum(1), torch.ones(11), atol=1e-3)
+    out = b(pose=torch.zeros(1, 31, 3))
+    p = dict(zip(b.landmark_names, b.points(out, b.landmark_names)[0]))
+    head = out.joints[0, b.joint_index("Head")]
+    assert p["nose"][2] > head[2] + 0.05 and abs(float(p["nose"][0])) < 1e-3  # in front, on the midline
+    assert p["left_eye"][0] > 0.01 > -0.01 > p["right_eye"][0] and p["left_ear"][0] > p["left_eye"][0]
+    foot = out.joints[0, b.joint_index("LeftFoot")]
+    assert p["left_big_toe"][2] > foot[2] + 0.1 > p["left_heel"][2] + 0.1  # toes forward, heel behind
+    mixed = b.points(out, ["Hips", "nose", "LeftFoot"])[0]
+    assert torch.equal(mixed[0], out.joints[0, 0]) and torch.equal(mixed[1], p["nose"]) and torch.equal(mixed[2], foot)
+    pose = torch.zeros(1, 31, 3)
+    pose[0, 0] = torch.tensor([0.0, torch.pi, 0.0])  # turned around: the nose goes behind the head
+    turned = b(pose=pose)
+    assert b.points(turned, ["nose"])[0, 0, 2] < turned.joints[0, b.joint_index("Head"), 2] - 0.05
+
+
 def test_transforms_skin_canonical_onto_posed(anny_body):
     b = anny_body
     g = torch.Generator().manual_seed(0)

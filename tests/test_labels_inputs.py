@@ -81,7 +81,8 @@ def test_keypoints_camera_and_body_init(tmp_path):
     mask = np.zeros((64, 64), bool)
     mask[40:60, 40:60] = True
     k = load_keypoints(kp, mask)
-    assert k.xy.shape == (14, 2) and np.allclose(k.xy, 50.0) and "Hips" in k.joints
+    assert k.xy.shape == (25, 2) and np.allclose(k.xy, 50.0) and "Hips" in k.joints
+    assert k.joints[0] == "nose" and k.joints[-1] == "right_heel"  # BODY_25 0 and 24: surface landmarks
     kp.write_text('{"people": []}')
     with pytest.raises(ValueError, match="no people"):
         load_keypoints(kp)

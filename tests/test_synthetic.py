@@ -47,7 +47,29 @@ def test_label_map_and_keypoints(anny_body, tmp_path):
     kp = load_keypoints(p, lab > 0)
     xy = np.round(kp.xy).astype(int)
     inside = [(lab[y, x] > 0) for x, y in xy if 0 <= x < 128 and 0 <= y < 128]
-    assert len(inside) == 14 and np.mean(inside) > 0.8  # joints project onto the person
+    assert len(inside) == 25 and np.mean(inside) > 0.8  # joints and landmarks project onto the person
+    assert (kp.confidence > 0).all()  # facing the camera: the face and the feet are seen
+    names = list(kp.joints)
+    nose, r_eye, l_eye = (xy[names.index(n)] for n in ("nose", "right_eye", "left_eye"))
+    assert lab[nose[1], nose[0]] == 13 and r_eye[0] < nose[0] < l_eye[0]  # on the face; person's right on image left
+
+
+def test_landmarks_turned_away_are_not_given(anny_body):
+    from fitting.synthetic import openpose_json
+
+    pose = torch.zeros(1, 31, 3)
+    pose[0, 0] = torch.tensor([torch.pi, 0.0, 0.0])  # upright in the camera frame, facing it
+    cam = Camera(300.0, 300.0, 64.0, 64.0, 128, 128)
+    for yaw, face_seen in ((0.0, True), (torch.pi, False)):
+        turn = torch.tensor([[0.0, float(yaw), 0.0]])
+        import roma
+
+        p = pose.clone()
+        p[0, 0] = roma.rotmat_to_rotvec(roma.rotvec_to_rotmat(pose[0, 0]) @ roma.rotvec_to_rotmat(turn[0]))
+        out = anny_body(pose=p, transl=torch.tensor([[0.0, 0.0, 4.0]]))
+        kp = np.asarray(openpose_json(out, anny_body, cam)["people"][0]["pose_keypoints_2d"]).reshape(25, 3)
+        assert (kp[[0, 15, 16], 2] > 0).all() == face_seen and (kp[[0, 15, 16], 2] == 0).all() != face_seen
+        assert (kp[[1, 2, 5, 8], 2] > 0).all()  # joints are always given
 
 
 def test_auto_framing_keeps_an_adult_in_the_image(anny_body):

@@ -25,6 +25,9 @@ logger = logging.getLogger(__name__)
 
 ANNY_RIGS = ("cmu_mb", "anny", "game_engine", "mixamo")
 PHENOTYPES = ("gender", "age", "muscle", "weight", "height", "proportions")
+# surface landmarks (Anny's COCO-WholeBody regressor) that OpenPose BODY_25 detects and no joint stands for
+LANDMARKS = ("nose", "left_eye", "right_eye", "left_ear", "right_ear", "left_big_toe", "right_big_toe",
+             "left_small_toe", "right_small_toe", "left_heel", "right_heel")
 # p_world = ANNY_TO_WORLD @ p_anny: (x, y, z) → (x, z, −y)
 ANNY_TO_WORLD = ((1.0, 0.0, 0.0), (0.0, 0.0, 1.0), (0.0, -1.0, 0.0))
 
@@ -89,6 +92,13 @@ class AnnyBody(BodyModel):
         weights.scatter_add_(1, model.vertex_bone_indices.long(), model.vertex_bone_weights.to(dtype))
         self.register_buffer("skinning_weights", weights / weights.sum(1, keepdim=True), persistent=False)
         self.register_buffer("to_world", torch.tensor(ANNY_TO_WORLD, dtype=dtype), persistent=False)
+        # face and foot landmarks from Anny's own COCO-WholeBody keypoint regressor (the body's
+        # joints stand for shoulders, elbows, wrists, hips, knees and ankles)
+        from anny.keypoints import KeypointsRegressor
+
+        reg = KeypointsRegressor.coco(model, labels=list(LANDMARKS))
+        self.landmark_names = tuple(reg.labels)
+        self.register_buffer("landmark_weights", reg.regression_weights.to(dtype), persistent=False)
         self.register_buffer(
             "canonical_rotations",
             canonical_rotations_from_rotvecs(self.joint_names, CANONICAL_ROTVECS.get(rig, {}), dtype),

@@ -50,9 +50,12 @@ class BodyModel(nn.Module):
         faces: (F, 3) int64 triangles.
         skinning_weights: (V, J) 𝒲, rows sum to 1.
         canonical_rotations: (J, 3, 3) C_j.
+        landmark_weights: (K, V) optional: row k regresses surface landmark k (nose, ear,
+            heel, ...) as a convex combination of vertices; absent for a backend without them.
     Attributes:
         name: backend name ('anny', 'smpl').
         joint_names: J names; parents: J parent indices (-1 for the root).
+        landmark_names: K names of the rows of ``landmark_weights`` (empty without them).
         num_betas: length of β.
     """
 
@@ -62,6 +65,7 @@ class BodyModel(nn.Module):
     joint_names: list[str]
     parents: list[int]
     num_betas: int
+    landmark_names: tuple[str, ...] = ()
 
     @property
     def num_joints(self) -> int:
@@ -84,6 +88,21 @@ class BodyModel(nn.Module):
             return self.joint_names.index(name)
         except ValueError:
             raise KeyError(f"{self.name} has no joint {name!r}; joints: {', '.join(self.joint_names)}") from None
+
+    def has_point(self, name: str) -> bool:
+        """Whether ``name`` is a joint or a surface landmark of this model."""
+        return name in self.joint_names or name in self.landmark_names
+
+    def points(self, out: "BodyOutput", names) -> torch.Tensor:
+        """(B, K, 3) posed positions of named joints and surface landmarks, in ``names``' order."""
+        cols = []
+        for n in names:
+            if n in self.landmark_names:
+                w = self.landmark_weights[self.landmark_names.index(n)]
+                cols.append(torch.einsum("v,bvk->bk", w, out.vertices))
+            else:
+                cols.append(out.joints[:, self.joint_index(n)])
+        return torch.stack(cols, 1)
 
     # --- to implement ---------------------------------------------------
     def _articulate(self, betas: torch.Tensor, local_rot: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
