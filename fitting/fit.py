@@ -259,6 +259,12 @@ class FitConfig:
         global_keypoints: the keypoints the ``global`` stage fits: ``torso`` (neck, shoulders,
             hips: the root is placed by the trunk, as in SMPLify's first stage), ``all``: every
             keypoint, so limbs still in the rest pose pull the root (see the module doc). (Default: torso)
+        lift_limbs: with keypoints and no initial pose (``--body-init``), the ``body`` stage starts
+            with each limb bone turned onto its child's keypoint ray (:mod:`fitting.limbs`)
+            instead of the rest pose's. (Default: True)
+        limb_flip_at: at this fraction of the ``body`` stage, each limb's depth-mirrored
+            alternatives (upper bone, lower bone, both; :mod:`fitting.limbs`) are scored by
+            the stage's loss, one coarse render each, and the best is kept; 0: off. (Default: 0.3)
     """
 
     iters: int = 150
@@ -307,6 +313,8 @@ class FitConfig:
     flush_denormals: bool = True
     garment_loss: str = "iou"
     global_keypoints: str = "torso"
+    limb_flip_at: float = 0.3
+    lift_limbs: bool = True
 
     def __post_init__(self):
         if self.global_keypoints not in ("torso", "all"):
@@ -427,6 +435,7 @@ class FitResult:
     seconds: dict[str, float] = field(default_factory=dict)
     interpenetration: dict[str, float] = field(default_factory=dict)  # IR (%) per garment vs the fitted body
     latent_search: dict[str, dict] = field(default_factory=dict)  # per garment: candidates' losses, the one chosen
+    limb_flips: list[str] = field(default_factory=list)  # depth flips kept, "joint:upper|lower|both"
 
 
 def default_camera(width: int, height: int) -> Camera:
@@ -493,6 +502,7 @@ class Fitter:
         self.fine_level = self._level(w, h, config.garment_spp, device)[1:] if config.fine_iters > 0 else self.garment_level
         self._level_now = (self.renderer, self.target)
         self.params = initial_body(body, target, camera, init)
+        self._init = init
         self.garments = {g: GarmentState(m, m.mean_latent.clone()) for g, m in garments.items()}
         self.meshing = _meshing(config.mc_resolution)  # the final extraction
         # re-extractions while fitting: never finer than the final one
@@ -508,8 +518,9 @@ class Fitter:
         self.seconds: dict[str, float] = {}
         self.latent_scores: dict[str, list[float]] = {}
         self.latent_candidate_names: dict[str, list[str]] = {}
+        self.limb_flips: list[str] = []
         self.timing = {"marching_cubes": 0.0, "skinning_mlps": 0.0, "sdf": 0.0, "body": 0.0, "render": 0.0,
-                       "backward": 0.0, "interp": 0.0, "collision": 0.0, "latent_search": 0.0}
+                       "backward": 0.0, "interp": 0.0, "collision": 0.0, "latent_search": 0.0, "limb_flips": 0.0}
         self.progress = progress
         self._kp_names = None
         if keypoints is not None:
@@ -822,6 +833,80 @@ class Fitter:
         self.timing["sdf"] += time.perf_counter() - t
         return total, {k: float(v.detach()) for k, v in terms.items()}
 
+    @torch.no_grad()
+    def lift_limbs(self) -> list[str]:
+        """Turn each limb bone onto its child's keypoint ray (:func:`fitting.limbs.lift_bone`),
+        parents first; bones whose two keypoints are not both confident stay. Returns the bones moved."""
+        from fitting.limbs import LIMBS, lift_bone, rotate_subtree
+
+        p, b, moved = self.params, self.body, []
+        names = self._kp_names or []
+        s = float(torch.exp(p.log_focal))
+        for limb in LIMBS:
+            for joint, child in limb:
+                if joint not in names or child not in names:
+                    continue
+                k_j, k_c = names.index(joint), names.index(child)
+                if min(float(self._kp_conf[k_j]), float(self._kp_conf[k_c])) < 0.1:
+                    continue
+                u, v = self._kp_xy[k_c]
+                cam = self.camera
+                ray = torch.tensor([(float(u) - cam.cx) / (cam.fx * s), (float(v) - cam.cy) / (cam.fy * s), 1.0])
+                joints = b(p.betas, p.pose, p.transl).joints[0]
+                ji, ci = b.joint_index(joint), b.joint_index(child)
+                q = lift_bone(joints[ji], joints[ci], ray)
+                p.pose.copy_(rotate_subtree(b, p.betas, p.pose.detach(), p.transl, ji, q))
+                moved.append(joint)
+        logger.info("limbs lifted onto the keypoints: %s", ", ".join(moved) or "none")
+        return moved
+
+    @torch.no_grad()
+    def try_limb_flips(self, it: int) -> list[str]:
+        """Score each limb's depth-mirrored alternatives (:mod:`fitting.limbs`) by the
+        ``body`` stage's loss and keep the best, limb after limb; returns the flips made."""
+        from fitting.limbs import LIMBS, flip_rotation, minimal_rotation, rotate_subtree
+
+        t0 = time.perf_counter()
+        p, b = self.params, self.body
+
+        def score() -> float:
+            out, posed, masks = self.render_all("body", it)  # one seed: the candidates see the same noise
+            total, terms = self.loss("body", out, masks, posed)
+            logger.debug("  terms %s", {k: round(v, 4) for k, v in terms.items()})
+            return float(total)
+
+        best, made = score(), []
+        for (upper, child), (lower, end) in LIMBS:
+            ju, jc, je = (b.joint_index(n) for n in (upper, child, end))
+            base = p.pose.detach().clone()
+            joints = b(p.betas, base, p.transl).joints[0]
+            d_u, d_l = joints[jc] - joints[ju], joints[je] - joints[jc]
+            q_u, q_l = flip_rotation(joints[ju], joints[jc]), flip_rotation(joints[jc], joints[je])
+            targets = {"upper": (q_u, None), "lower": (None, q_l), "both": (q_u, q_l)}
+            pick = None
+            for what, (qu, ql) in targets.items():
+                if (what != "lower" and qu is None) or (what != "upper" and ql is None):
+                    continue
+                pose = base
+                if qu is not None:  # the upper bone mirrored, the lower keeps its own direction
+                    pose = rotate_subtree(b, p.betas, pose, p.transl, ju, qu)
+                j2 = b(p.betas, pose, p.transl).joints[0]
+                want = d_l if ql is None else ql @ d_l
+                pose = rotate_subtree(b, p.betas, pose, p.transl, jc, minimal_rotation(j2[je] - j2[jc], want))
+                p.pose.copy_(pose)
+                s = score()
+                logger.debug("limb flip %s %s: loss %.4f (best so far %.4f)", upper, what, s, best)
+                if s < best:
+                    best, pick = s, (what, pose.clone())
+                p.pose.copy_(base)
+            if pick is not None:
+                p.pose.copy_(pick[1])
+                made.append(f"{upper}:{pick[0]}")
+        self.timing["limb_flips"] = self.timing.get("limb_flips", 0.0) + time.perf_counter() - t0
+        self.limb_flips = made
+        logger.info("limb flips: %s", ", ".join(made) or "none")
+        return made
+
     def _optimizer(self, stage: str) -> torch.optim.Optimizer:
         c, p = self.config, self.params
         if not c.optimise_body:
@@ -870,12 +955,16 @@ class Fitter:
             if stage == "garments" and not self.garments:
                 continue
             t_stage = time.perf_counter()
+            if stage == "body" and c.lift_limbs and self._kp_names and (self._init or {}).get("pose") is None:
+                self.lift_limbs()
             if stage == "garments" and c.latent_search:
                 self.choose_latents()
             opt = self._optimizer(stage)
             base_lrs = [grp["lr"] for grp in opt.param_groups]
             for i in range(n):
                 self._kp_sigma = _keypoint_sigma_schedule(c, stage, i, *iters[:2])
+                if stage == "body" and c.limb_flip_at > 0 and i == int(c.limb_flip_at * n) and self.try_limb_flips(it_global):
+                    opt.state.pop(self.params.pose, None)  # Adam's moments belong to the other branch
                 final = {"garments": c.garment_lr_final, "body": c.body_lr_final}.get(stage, 1.0)
                 if final != 1.0:
                     for grp, lr in zip(opt.param_groups, base_lrs):
@@ -938,7 +1027,8 @@ class Fitter:
         return FitResult(detached, self.garments, out.vertices[0].detach(), {k: v.detach() for k, v in posed.items()},
                          fitted_camera, masks, self.target, ious, self.history, dict(self.seconds), ir,
                          {k: {"losses": [x if math.isfinite(x) else None for x in v], "chosen": int(np.argmin(v)),
-                              "candidates": self.latent_candidate_names[k]} for k, v in self.latent_scores.items()})
+                              "candidates": self.latent_candidate_names[k]} for k, v in self.latent_scores.items()},
+                         list(self.limb_flips))
 
 
 def _keypoint_sigma_schedule(c: "FitConfig", stage: str, i: int, n_global: int, n_body: int) -> float:

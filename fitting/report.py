@@ -132,6 +132,7 @@ def write_outputs(out_dir: str | Path, result: FitResult, body_model_name: str, 
             "final_losses": {k: v for k, v in result.history[-1].items()} if result.history else {},
             "garments": garments,
             "latent_search": result.latent_search,
+            "limb_flips": result.limb_flips,
             **extra_report,
         }
         (tmp / "params.json").write_text(json.dumps(params, indent=2))

@@ -343,3 +343,42 @@ def test_smplicit_procedure_recovers_a_sphere_garment(anny_body, monkeypatch):
     z0 = float(res.garments["upper"].z[0])
     assert -0.065 < z0 < -0.03, z0
     assert f.timing["render"] < 1.0 and "smplicit_upper" in f.history[-1]   # only the final render
+
+
+def test_lift_limbs_puts_joints_on_their_keypoints(anny_body):
+    """Without an initial pose, the body stage starts with each limb bone turned onto its child's
+    keypoint ray: the rest pose's arms and legs jump to where the keypoints are."""
+    from fitting.inputs import Keypoints
+    from fitting.synthetic import openpose_json
+
+    cam = Camera(300.0, 300.0, 64.0, 64.0, 128, 128)
+    pose, transl = upright((0.0, 0.1, 4.0))
+    for j, rv in (("LeftUpLeg", (-0.9, 0.0, 0.0)), ("RightLeg", (0.8, 0.0, 0.0)), ("LeftArm", (0.0, 0.0, -0.8)),
+                  ("RightForeArm", (0.0, -1.0, 0.0))):
+        pose[0, anny_body.joint_index(j)] = torch.tensor(rv)
+    with torch.no_grad():
+        out = anny_body(None, pose, transl)
+    target = MaskRenderer(cam, 3, 4).render_target([MeshInput(out.vertices[0], anny_body.faces, 0)], spp=8)
+    kp = np.asarray(openpose_json(out, anny_body, cam)["people"][0]["pose_keypoints_2d"]).reshape(25, 3)
+    from fitting.inputs import BODY25_POINTS
+
+    idx = sorted(BODY25_POINTS)
+    keypoints = Keypoints(kp[idx, :2], kp[idx, 2], tuple(BODY25_POINTS[i] for i in idx))
+    f = Fitter(anny_body, {}, target, cam, FitConfig(), keypoints=keypoints,
+               init={"transl": transl[0].numpy()})
+    f.params.pose.data[0, 0] = pose[0, 0]  # the trunk placed, as after the global stage
+
+    def pixel_error(names):
+        with torch.no_grad():
+            uv = cam.project(anny_body.points(anny_body(f.params.betas, f.params.pose, f.params.transl), names)[0])
+        want = torch.as_tensor(np.stack([keypoints.xy[keypoints.joints.index(n)] for n in names]), dtype=torch.float32)
+        return (uv - want).norm(dim=-1)
+
+    ends = ["LeftLeg", "LeftFoot", "RightLeg", "RightFoot", "LeftForeArm", "LeftHand", "RightForeArm", "RightHand"]
+    before = pixel_error(ends)
+    moved = f.lift_limbs()
+    assert set(moved) == {"LeftUpLeg", "LeftLeg", "RightUpLeg", "RightLeg", "LeftArm", "LeftForeArm", "RightArm",
+                          "RightForeArm"}
+    after = pixel_error(ends)
+    # on their rays, but for a bone of the fit's adult β that cannot reach its keypoint (then pointed at it)
+    assert before.max() > 20.0 and (after < 0.01).sum() >= 7 and after.max() < 2.5, (before, after)
