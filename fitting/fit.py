@@ -10,9 +10,25 @@ Stages (measured on the shipped example, see benchmarks/fit.py):
 
 | stage | optimises | why |
 |---|---|---|
-| ``global`` | t, θ_0, s | place the person before articulating: the silhouette IoU is flat otherwise |
-| ``body`` | + θ, β | articulate and shape the body against the person silhouette and body mask |
+| ``global`` | t, θ_0, s | place the person before articulating: the silhouette IoU is flat otherwise; the keypoint term uses the trunk's keypoints only (``global_keypoints``) |
+| ``body`` | + θ, β | articulate and shape the body against the person silhouette and body mask; without ``--body-init`` the limbs first jump onto their keypoints (``lift_limbs``), and at 30 % of the stage each limb's depth-mirrored alternatives are tried (``limb_flip_at``; :mod:`fitting.limbs`) |
 | ``garments`` | + z | garments, with body and garments jointly (occlusions are real) |
+
+Keypoints (OpenPose BODY_25): the 14 that have a joint of the rig (neck, shoulders, elbows,
+wrists, mid-hip, hips, knees, ankles) are fitted to the joints; nose, eyes, ears, big and small
+toes and heels to surface landmarks regressed from the body's vertices (Anny's own
+COCO-WholeBody regressor, :meth:`dig_models.body.base.BodyModel.points`): the head's and the
+feet's orientation, which joints alone leave free (the head and the feet hold half of Anny's
+vertices).
+
+Without a body initialisation (what a user with a photo, its label map and OpenPose keypoints
+runs), session 13's fit started every limb from the rest pose and fitted the root to all
+keypoints at once: on the 20 items of ``dig eval-synthetic --variants ours_no_init`` the centred
+body MVE was 189 mm (IoU 0.850 / 0.813), against 50 mm from the perturbed initialisation —
+roots turned 10–30° about the vertical (the arms' keypoints pulling the root while the arms
+were still at the sides), thighs twisted or raised away from the camera instead of towards it.
+See fitting/eval_synthetic.py for the figures with the trunk-only global stage, the lifted
+limbs and the flips.
 
 Garments are re-extracted by marching cubes every ``reextract_every`` iterations of the
 garment stage; between re-extractions, the vertices carry ∂x/∂z = −n ∂f/∂z
