@@ -10,7 +10,7 @@ Stages (measured on the shipped example, see benchmarks/fit.py):
 
 | stage | optimises | why |
 |---|---|---|
-| ``global`` | t, θ_0, s | place the person before articulating: the silhouette IoU is flat otherwise; the keypoint term uses the trunk's keypoints only (``global_keypoints``) |
+| ``global`` | t, θ_0, s | place the person before articulating: the silhouette IoU is flat otherwise; without ``--body-init`` the keypoint term uses the trunk's keypoints only (``global_keypoints``) |
 | ``body`` | + θ, β | articulate and shape the body against the person silhouette and body mask; without ``--body-init`` the limbs first jump onto their keypoints (``lift_limbs``, :mod:`fitting.limbs`) |
 | ``garments`` | + z | garments, with body and garments jointly (occlusions are real) |
 
@@ -274,7 +274,9 @@ class FitConfig:
             one (``benchmarks/fit.py``). (Default: True)
         global_keypoints: the keypoints the ``global`` stage fits: ``torso`` (neck, shoulders,
             hips: the root is placed by the trunk, as in SMPLify's first stage), ``all``: every
-            keypoint, so limbs still in the rest pose pull the root (see the module doc). (Default: torso)
+            keypoint, so limbs still in the rest pose pull the root (see the module doc);
+            ``auto``: ``torso`` without an initial pose (``--body-init``), ``all`` with one, whose
+            limbs agree with their keypoints. (Default: auto)
         lift_limbs: with keypoints and no initial pose (``--body-init``), the ``body`` stage starts
             with each limb bone turned onto its child's keypoint ray (:mod:`fitting.limbs`)
             instead of the rest pose's. (Default: True)
@@ -333,13 +335,13 @@ class FitConfig:
     latent_search_skinning: str = "closest"
     flush_denormals: bool = True
     garment_loss: str = "iou"
-    global_keypoints: str = "torso"
+    global_keypoints: str = "auto"
     limb_flip_at: float = 0.0
     lift_limbs: bool = True
 
     def __post_init__(self):
-        if self.global_keypoints not in ("torso", "all"):
-            raise ValueError(f"global_keypoints must be 'torso' or 'all', got {self.global_keypoints!r}")
+        if self.global_keypoints not in ("auto", "torso", "all"):
+            raise ValueError(f"global_keypoints must be 'auto', 'torso' or 'all', got {self.global_keypoints!r}")
         if self.garment_loss not in ("iou", "smplicit"):
             raise ValueError(f"garment_loss must be 'iou' or 'smplicit', got {self.garment_loss!r}")
         if self.garment_loss == "smplicit" and self.optimise_body:
@@ -553,7 +555,9 @@ class Fitter:
             self._kp_xy = torch.as_tensor(keypoints.xy[known], dtype=torch.float32)
             self._kp_conf = torch.as_tensor(keypoints.confidence[known], dtype=torch.float32)
             torso = torch.tensor([j in TORSO_KEYPOINTS for j in self._kp_names], dtype=torch.float32)
-            self._kp_conf_global = self._kp_conf * torso if config.global_keypoints == "torso" else self._kp_conf
+            trunk_only = config.global_keypoints == "torso" or (config.global_keypoints == "auto"
+                                                                 and (init or {}).get("pose") is None)
+            self._kp_conf_global = self._kp_conf * torso if trunk_only else self._kp_conf
         self._kp_sigma = config.keypoint_sigma
 
     def _level(self, w: int, h: int, spp: int, device: str):

@@ -382,3 +382,26 @@ def test_lift_limbs_puts_joints_on_their_keypoints(anny_body):
     after = pixel_error(ends)
     # on their rays, but for a bone of the fit's adult β that cannot reach its keypoint (then pointed at it)
     assert before.max() > 20.0 and (after < 0.01).sum() >= 7 and after.max() < 2.5, (before, after)
+
+
+def test_global_stage_keypoints_follow_the_initial_pose(anny_body):
+    """Without an initial pose the global stage fits the trunk's keypoints only (the limbs are
+    still in the rest pose); with one, every keypoint; the later stages always use all."""
+    from fitting.fit import TORSO_KEYPOINTS
+    from fitting.inputs import Keypoints
+
+    names = ("Neck1", "RightArm", "RightHand", "Hips", "LeftFoot", "nose")
+    kp = Keypoints(np.full((6, 2), 30.0), np.full(6, 0.9), names)
+    target = torch.zeros(64, 64, 3)
+    target[20:50, 25:40, 0] = 1.0
+    trunk = torch.tensor([n in TORSO_KEYPOINTS for n in names])
+    pose, transl = upright()
+    for init, cfg, trunk_only in ((None, FitConfig(), True), ({"pose": pose[0].numpy()}, FitConfig(), False),
+                                  ({"pose": pose[0].numpy()}, FitConfig(global_keypoints="torso"), True),
+                                  (None, FitConfig(global_keypoints="all"), False)):
+        f = Fitter(anny_body, {}, target, CAM, cfg, keypoints=kp, init=init)
+        assert torch.equal(f._kp_conf, torch.full((6,), 0.9))
+        want = torch.where(trunk, 0.9, 0.0) if trunk_only else torch.full((6,), 0.9)
+        assert torch.allclose(f._kp_conf_global, want)
+    with pytest.raises(ValueError, match="global_keypoints"):
+        FitConfig(global_keypoints="limbs")
