@@ -11,7 +11,7 @@ Stages (measured on the shipped example, see benchmarks/fit.py):
 | stage | optimises | why |
 |---|---|---|
 | ``global`` | t, θ_0, s | place the person before articulating: the silhouette IoU is flat otherwise; without ``--body-init`` the keypoint term uses the trunk's keypoints only (``global_keypoints``) |
-| ``body`` | + θ, β | articulate and shape the body against the person silhouette and body mask; without ``--body-init`` the limbs first jump onto their keypoints (``lift_limbs``, :mod:`fitting.limbs`) |
+| ``body`` | + θ, β | articulate and shape the body against the person silhouette and body mask; without ``--body-init`` the limbs first jump onto their keypoints (``lift_limbs``), and at 30 % of the stage each limb's depth-mirrored alternatives are tried (``limb_flip_at``; :mod:`fitting.limbs`) |
 | ``garments`` | + z | garments, with body and garments jointly (occlusions are real) |
 
 Keypoints (OpenPose BODY_25): the 14 that have a joint of the rig (neck, shoulders, elbows,
@@ -283,11 +283,12 @@ class FitConfig:
         limb_flip_at: at this fraction of the ``body`` stage, each limb's depth-mirrored
             alternatives (upper bone, lower bone, both; :mod:`fitting.limbs`) are scored by
             the stage's loss, one coarse render each (~1 s per fit), and the best is kept; 0: off.
-            Off, as it changed nothing measurable: at 0.3 (session 14) it kept a flip in 1 of 19
-            eval-synthetic fits (10 ``ours``, 9 ``ours_no_init``); the silhouette and the keypoints
-            barely tell the mirrored limbs apart, so the pose prior decides, and it always raised
-            the prior's energy (by 0.1–0.9 of the loss on item 17, whose true thigh is raised
-            towards the camera while the fit's points away). (Default: 0.0)
+            The silhouette and the keypoints barely tell mirrored limbs apart, so the pose prior
+            mostly decides. Session 14, ``dig eval-synthetic --n 20``: with the perturbed
+            initialisation no flip was kept (10 fits); without an initial pose, 3 of 20 fits kept
+            one, and refitted with flips off those 3 had a centred body MVE of 313 / 155 / 283 mm
+            against 285 / 106 / 130 mm with them (IoU 0.820 / 0.888 / 0.892 against 0.808 / 0.886
+            / 0.925). (Default: 0.3)
     """
 
     iters: int = 150
@@ -336,7 +337,7 @@ class FitConfig:
     flush_denormals: bool = True
     garment_loss: str = "iou"
     global_keypoints: str = "auto"
-    limb_flip_at: float = 0.0
+    limb_flip_at: float = 0.3
     lift_limbs: bool = True
 
     def __post_init__(self):

@@ -405,3 +405,36 @@ def test_global_stage_keypoints_follow_the_initial_pose(anny_body):
         assert torch.allclose(f._kp_conf_global, want)
     with pytest.raises(ValueError, match="global_keypoints"):
         FitConfig(global_keypoints="limbs")
+
+
+def test_limb_flip_kept_when_the_loss_prefers_it(anny_body):
+    """A thigh raised away from the camera and the same thigh raised towards it look alike; with
+    a pose energy that prefers knees in front of the hips, try_limb_flips takes the mirrored
+    branch and keeps the knee's image position."""
+    from fitting.inputs import Keypoints
+
+    b = anny_body
+    hip, knee = b.joint_index("LeftUpLeg"), b.joint_index("LeftLeg")
+
+    class KneesForward:  # a pose energy: the knee's depth behind the hip, in the camera frame
+        def energy(self, pose):
+            with torch.no_grad():
+                j = b(None, pose, None).joints[0]
+            return 100.0 * torch.relu(j[knee, 2] - j[hip, 2])[None]
+
+    cam = Camera(300.0, 300.0, 64.0, 64.0, 128, 128)
+    pose, transl = upright((0.0, 0.1, 4.0))
+    pose[0, hip] = torch.tensor([0.9, 0.0, 0.0])  # raised backwards: the knee behind the hip
+    with torch.no_grad():
+        out = b(None, pose, transl)
+    target = MaskRenderer(cam, 3, 4).render_target([MeshInput(out.vertices[0], b.faces, 0)], spp=8)
+    kp = Keypoints(np.zeros((1, 2)), np.zeros(1), ("Hips",))
+    f = Fitter(b, {}, target, cam, FitConfig(), pose_prior=KneesForward(), keypoints=kp,
+               init={"pose": pose[0].numpy(), "transl": transl[0].numpy(), "betas": np.zeros(6)})
+    made = f.try_limb_flips(0)
+    assert any(m.startswith("LeftUpLeg:") for m in made), made
+    with torch.no_grad():
+        new = b(f.params.betas, f.params.pose, f.params.transl).joints[0]
+    assert new[knee, 2] < new[hip, 2] < out.joints[0, knee, 2]  # the knee came in front of the hip
+    assert (cam.project(new[knee][None]) - cam.project(out.joints[0, knee][None])).norm() < 1.0
+    assert f.limb_flips == made and f.timing["limb_flips"] > 0
