@@ -68,6 +68,32 @@ IR 0.64 / 0.47 %; GT body on the 5 items with the most back faces (``--items 1,8
 --set two_sided_garments=False``): mean IoU 0.870 both, CD 7.82 / 7.88. Mean IoU is the mean of
 the body's and the garment's.
 
+Session 14: keypoints and the body's initialisation (``ours`` and ``ours_no_init``, 20 items,
+shipped weights; out/eval_s14_ours_final, out/eval_s14_lift; session 13's code in out/eval_s14,
+which is out/eval_s12b plus ``--variants ours_no_init``):
+
+| fit | centred MVE mean / median (mm) | mean IoU | centred CD mean / median | IR (%) |
+|---|---|---|---|---|
+| ours, session 13 (upper, lower) | 53.4, 47.2 / 51.0 | 0.916, 0.901 | 17.03, 15.84 / 13.76 | 0.49, 0.44 |
+| ours, session 14 | 50.4, 46.6 / 44.8 | 0.917, 0.901 | 14.66, 18.33 / 12.63 | 0.38, 0.47 |
+| ours_no_init, session 13 | 189.6, 188.2 / 192.5 | 0.850, 0.813 | 120.9, 134.1 / 101.1 | 0.06, 0.00 |
+| ours_no_init, session 14 | 126.2, 151.4 / 103.6 | 0.892, 0.863 | 58.9, 145.4 / 40.7 | 0.10, 0.52 |
+
+``ours_no_init`` is what a user gets from a label map, OpenPose keypoints and a camera: session
+13's fit of it was hardly better than its rest-pose start (IoU 0.83). What changed: the face and
+foot keypoints are fitted (surface landmarks; with them the head's global orientation error of
+``ours`` fell from 12.6° to 2.6° and the feet's from 8.3 / 6.5° to 4.8 / 5.3°); without an initial
+pose the global stage fits the trunk's keypoints only, the limbs are lifted onto their keypoint
+rays before the body stage, and depth-mirrored limbs are tried (:mod:`fitting.limbs`; on 5
+hard items the trunk-only global stage alone took the centred MVE from 321 to 265 mm). 6 of 20
+``ours_no_init`` items got worse (003, 004, 005, 012, 014 by 32–66 mm, 009 by 6), 14 better;
+item 019's lower garment (a 607 centred CD, a leg folded the wrong way) carries the lower mean.
+The pose prior's weight 0.005 instead of 0.02 did not help either fit (``ours``, 10 items: centred
+MVE 47.9 against 52.3 mm, but centred CD 14.0 against 17.8 and mixed per item; ``ours_no_init``
+with flips off: median 131 against 104 mm), although the fitted poses' prior energy (2–11) is far
+below the true poses' (16–65): the prior, trained on 660 CMU poses, pulls towards its training
+poses.
+
 Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks
 (so removing a variant's entry from an item's ``results.json`` redoes just that fit, and
