@@ -27,7 +27,7 @@ from fitting.fit import FitConfig, config_overrides  # noqa: E402
 from fitting.fit_command import read_inputs, run_fit  # noqa: E402
 
 COMPONENTS = ("marching_cubes_s", "skinning_mlps_s", "sdf_s", "body_s", "render_s", "backward_s", "interp_s",
-              "collision_s", "latent_search_s")
+              "collision_s", "latent_search_s", "limb_flips_s")
 
 
 def main() -> None:
