@@ -47,12 +47,12 @@ iterations, this project's 2-core CPU machine while other jobs ran on it; second
 ±25 % with that load, and IoUs by ±0.05 between runs because drjit's scatter-add order is not
 deterministic):
 
-| | before | after (loaded) | session 3, idle | session 6, idle | session 8, idle | session 10, idle | session 11, idle | session 12, idle |
-|---|---|---|---|---|---|---|---|---|
-| total | 370 s | 61–77 s | 53.2 s | 46.6 s | 60.3 s | 51.2 s | 67.3 s | 52.6 s |
-| global / body / garments stages | 16 / 29 / 314 | 6–7 / 6–13 / 42–46 | 4.4 / 7.1 / 35.7 | 3.4 / 6.2 / 32.6 | 4.5 / 8.2 / 41.3 | 4.0 / 8.5 / 34.9 | 5.0 / 9.3 / 46.0 | 2.8 / 5.1 / 38.1 |
-| marching cubes / skinning MLPs / SDF | 61 / 38 / 33 | 9–10 / 11–15 / 0.6–0.8 | 8.2 / 8.9 / 0.6 | 8.1 / 6.2 / 2.4 | 11.0 / 8.0 / 3.0 | 7.9 / 4.5 / 2.6 | 11.6 / 5.3 / 3.6 | 12.3 / 5.5 / 3.3 |
-| render / backward / collision step | 32 / 154 / – | 10–14 / 23–30 / – | 7.2 / 18.5 / 0.9 | 6.6 / 15.2 / 0.8 | 8.4 / 18.8 / 1.0 | 7.6 / 19.0 / 0.9 | 9.0 / 24.7 / 1.7 | 7.7 / 14.0 / 1.5 |
+| | before | after (loaded) | session 3, idle | session 6, idle | session 8, idle | session 10, idle | session 11, idle | session 12, idle | session 14, idle |
+|---|---|---|---|---|---|---|---|---|---|
+| total | 370 s | 61–77 s | 53.2 s | 46.6 s | 60.3 s | 51.2 s | 67.3 s | 52.6 s | 66.5 s |
+| global / body / garments stages | 16 / 29 / 314 | 6–7 / 6–13 / 42–46 | 4.4 / 7.1 / 35.7 | 3.4 / 6.2 / 32.6 | 4.5 / 8.2 / 41.3 | 4.0 / 8.5 / 34.9 | 5.0 / 9.3 / 46.0 | 2.8 / 5.1 / 38.1 | 3.6 / 7.5 / 47.9 |
+| marching cubes / skinning MLPs / SDF | 61 / 38 / 33 | 9–10 / 11–15 / 0.6–0.8 | 8.2 / 8.9 / 0.6 | 8.1 / 6.2 / 2.4 | 11.0 / 8.0 / 3.0 | 7.9 / 4.5 / 2.6 | 11.6 / 5.3 / 3.6 | 12.3 / 5.5 / 3.3 | 14.3 / 6.6 / 3.8 |
+| render / backward / collision step | 32 / 154 / – | 10–14 / 23–30 / – | 7.2 / 18.5 / 0.9 | 6.6 / 15.2 / 0.8 | 8.4 / 18.8 / 1.0 | 7.6 / 19.0 / 0.9 | 9.0 / 24.7 / 1.7 | 7.7 / 14.0 / 1.5 | 9.3 / 19.6 / 1.8 |
 
 (The idle columns are ``benchmarks/fit.py --repeats 3``, median, on the example remade in
 session 3 with nothing else running; the closest-vertex baseline took 60.3 s, 46.2 s, 64.6 s
@@ -73,7 +73,14 @@ start (no cost). Session 12's column is the median of 3 fits run interleaved wit
 session, the same code took 56–71 s), from the gradient pass's one silhouette sample per pixel
 (``grad_spp``: backward 20.6 → 14.0 s, global + body stages 11.5 → 7.9 s); IoU body / upper / lower
 0.810 / 0.815 / 0.943 (session 11's code 0.805 / 0.816 / 0.946). Rendering the garments
-two-sided while fitting would add ~75 ms per render and backward (``two_sided_garments``). The ghost-free session-4 SDFs give smaller shells, the likely reason for the faster
+two-sided while fitting would add ~75 ms per render and backward (``two_sided_garments``). Session 14's column is the median of 4 fits interleaved with 5 of session 13's code (commit
+ea6ec97, a worktree; 59.6 s on this day's machine, 52.6 s in session 13): 66.5 s (67.9 / 70.1 /
+62.6 / 65.0 against 65.3 / 59.6 / 55.9 / 57.6 / 64.5). The limb lifting and flips cost ~1.1 s
+(``limb_flips_s`` 0.9); the rest is the garment stage on the larger garments this fit ends with
+(the lifted arms lead the latent search to another upper candidate; final meshes 16.4k / 28.7k
+vertices against 14.9k / 26.1k): with ``--set lift_limbs=False --set limb_flip_at=0 --set
+global_keypoints=all`` the same code took 62.5 s beside session 13's 64.5 s. The face and foot
+landmarks cost nothing measurable. The ghost-free session-4 SDFs give smaller shells, the likely reason for the faster
 extractions. Session 5 adds the latent search, 3.1–3.3 s, whose marching cubes and renders
 are in those rows too. Session 6's surface tracking evaluates f at every garment vertex in the
 forward pass: SDF 0.4 → 2.4 s.)
