@@ -77,8 +77,8 @@ two-sided while fitting would add ~75 ms per render and backward (``two_sided_ga
 ea6ec97, a worktree; 59.6 s on this day's machine, 52.6 s in session 13): 66.5 s (67.9 / 70.1 /
 62.6 / 65.0 against 65.3 / 59.6 / 55.9 / 57.6 / 64.5). The limb lifting and flips cost ~1.1 s
 (``limb_flips_s`` 0.9); the rest is the garment stage on the larger garments this fit ends with
-(the lifted arms lead the latent search to another upper candidate; final meshes 16.4k / 28.7k
-vertices against 14.9k / 26.1k): with ``--set lift_limbs=False --set limb_flip_at=0 --set
+(in one fit of each, the latent search chose another upper candidate and the final meshes had
+16.4k / 28.7k vertices against 14.9k / 26.1k): with ``--set lift_limbs=False --set limb_flip_at=0 --set
 global_keypoints=all`` the same code took 62.5 s beside session 13's 64.5 s. The face and foot
 landmarks cost nothing measurable. The ghost-free session-4 SDFs give smaller shells, the likely reason for the faster
 extractions. Session 5 adds the latent search, 3.1–3.3 s, whose marching cubes and renders
@@ -909,11 +909,11 @@ class Fitter:
             return float(total)
 
         best, made = score(), []
-        for (upper, child), (lower, end) in LIMBS:
+        for (upper, child), (_, end) in LIMBS:
             ju, jc, je = (b.joint_index(n) for n in (upper, child, end))
             base = p.pose.detach().clone()
             joints = b(p.betas, base, p.transl).joints[0]
-            d_u, d_l = joints[jc] - joints[ju], joints[je] - joints[jc]
+            d_l = joints[je] - joints[jc]
             q_u, q_l = flip_rotation(joints[ju], joints[jc]), flip_rotation(joints[jc], joints[je])
             targets = {"upper": (q_u, None), "lower": (None, q_l), "both": (q_u, q_l)}
             pick = None
