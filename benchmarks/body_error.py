@@ -6,18 +6,28 @@ folder, and the same with the true shape β or the true pose θ put in place of 
 Session 13 on out/eval_s12b (20 items): centred MVE 50.3 mm; with the true β 44.6 mm; with the
 true θ (and translation) 18.6 mm. The pose, not the shape, is what the one-view fit gets wrong,
 at a body IoU of ~0.93 with exact 2D keypoints: out-of-plane limb and torso rotations.
+
+It also prints, per item and as means, the error of the global orientation (degrees) of the
+pelvis, the head and the feet, and the pelvis' signed turn about the camera's vertical (yaw).
+Session 14: out/eval_s14 (session 13's code) ``--variant ours`` head 12.6°, feet 8.2 / 6.1°;
+out/eval_s14_ours_final (session 14) head 2.6°, feet 4.4 / 4.8° (the face and foot keypoints);
+``--variant ours_no_init`` on out/eval_s14: pelvis yaw 9.5–31.4° either way (mean 20.6°).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
 import numpy as np
+import roma
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+JOINTS = ("Hips", "Head", "LeftFoot", "RightFoot")  # whose global orientation error is printed
 
 
 def main() -> int:
@@ -32,6 +42,7 @@ def main() -> int:
         print(f"{a.eval_dir}: not a `dig eval-synthetic` folder (no items/)", file=sys.stderr)
         return 2
     body = load_body_model("anny")
+    joints = [body.joint_index(n) for n in JOINTS]
     rows = []
     for item in sorted((a.eval_dir / "items").iterdir()):
         params = item / f"fit_{a.variant}" / "params.json"
@@ -42,16 +53,25 @@ def main() -> int:
         b, th, tr = (torch.tensor([fit[k]], dtype=torch.float32) for k in ("betas", "pose", "transl"))
         gb, gth, gtr = (torch.tensor(truth[k], dtype=torch.float32) for k in ("betas", "pose", "transl"))
         with torch.no_grad():
-            gt = body(gb, gth, gtr).vertices[0]
-            err = [mean_vertex_error(body(*x).vertices[0], gt, centred=True)
-                   for x in ((b, th, tr), (gb, th, tr), (b, gth, gtr))]
-        rows.append(err)
-        print(f"{item.name:44s} centred MVE {err[0]:6.1f} mm | true β {err[1]:6.1f} | true θ {err[2]:6.1f}")
+            true_out, fit_out = body(gb, gth, gtr), body(b, th, tr)
+            gt = true_out.vertices[0]
+            err = [mean_vertex_error(x.vertices[0], gt, centred=True)
+                   for x in (fit_out, body(gb, th, tr), body(b, gth, gtr))]
+            # G_j = W_j W_j(canonical)⁻¹, so the angle between two G_j is that between the world rotations
+            g_fit, g_true = fit_out.transforms[0, joints, :3, :3], true_out.transforms[0, joints, :3, :3]
+            angles = torch.rad2deg(roma.rotmat_geodesic_distance(g_fit, g_true)).tolist()
+            rel = g_fit[0] @ g_true[0].T  # the pelvis' error in the camera frame (y down)
+            yaw = math.degrees(math.atan2(float(rel[0, 2]), float(rel[2, 2])))
+        rows.append(err + angles + [abs(yaw)])
+        print(f"{item.name:44s} centred MVE {err[0]:6.1f} mm | true β {err[1]:6.1f} | true θ {err[2]:6.1f} | "
+              + " ".join(f"{n} {v:5.1f}°" for n, v in zip(JOINTS, angles)) + f" | yaw {yaw:+6.1f}°")
     if not rows:
         print(f"{a.eval_dir}: no fit_{a.variant}/params.json under items/", file=sys.stderr)
         return 2
     m = np.mean(rows, 0)
     print(f"mean over {len(rows)} items: centred MVE {m[0]:.1f} mm | with the true β {m[1]:.1f} | with the true θ {m[2]:.1f}")
+    print("mean global orientation error: " + ", ".join(f"{n} {v:.1f}°" for n, v in zip(JOINTS, m[3:-1]))
+          + f"; |yaw| of the pelvis {m[-1]:.1f}°")
     return 0
 
 

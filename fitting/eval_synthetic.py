@@ -82,10 +82,13 @@ which is out/eval_s12b plus ``--variants ours_no_init``):
 ``ours_no_init`` is what a user gets from a label map, OpenPose keypoints and a camera: session
 13's fit of it was hardly better than its rest-pose start (IoU 0.83). What changed: the face and
 foot keypoints are fitted (surface landmarks; with them the head's global orientation error of
-``ours`` fell from 12.6° to 2.6° and the feet's from 8.3 / 6.5° to 4.8 / 5.3°); without an initial
+``ours`` fell from 12.6° to 2.6° and the feet's from 8.2 / 6.1° to 4.4 / 4.8°,
+``benchmarks/body_error.py``); without an initial
 pose the global stage fits the trunk's keypoints only, the limbs are lifted onto their keypoint
 rays before the body stage, and depth-mirrored limbs are tried (:mod:`fitting.limbs`; on 5
-hard items the trunk-only global stage alone took the centred MVE from 321 to 265 mm). 6 of 20
+hard items the trunk-only global stage alone took the centred MVE from 321 to 265 mm: ``--items
+0,6,8,17,19 --variants ours_no_init --set lift_limbs=False --set limb_flip_at=0``, then without the
+landmarks). 6 of 20
 ``ours_no_init`` items got worse (003, 004, 005, 012, 014 by 32–66 mm, 009 by 6), 14 better;
 item 019's lower garment (a 607 centred CD, a leg folded the wrong way) carries the lower mean.
 The pose prior's weight 0.005 instead of 0.02 did not help either fit (``ours``, 10 items: centred

@@ -25,8 +25,8 @@ Without a body initialisation (what a user with a photo, its label map and OpenP
 runs), session 13's fit started every limb from the rest pose and fitted the root to all
 keypoints at once: on the 20 items of ``dig eval-synthetic --variants ours_no_init`` the centred
 body MVE was 189 mm (IoU 0.850 / 0.813), against 50 mm from the perturbed initialisation —
-roots turned 10–30° about the vertical (the arms' keypoints pulling the root while the arms
-were still at the sides), thighs twisted or raised away from the camera instead of towards it.
+pelvises turned 10–31° about the vertical (``benchmarks/body_error.py out/eval_s14 --variant
+ours_no_init``; the arms' keypoints pulled the root while the arms were still at the sides), thighs twisted or raised away from the camera instead of towards it.
 See fitting/eval_synthetic.py for the figures with the trunk-only global stage, the lifted
 limbs and the flips.
 
