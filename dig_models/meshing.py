@@ -17,29 +17,44 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-# Points evaluated per network call: bounds peak memory of the MLP activations.
-EVAL_CHUNK = 65536
+# Points evaluated per network call: bounds peak memory of the MLP activations, and keeps
+# each layer's activations (4096 × 128 floats) in cache: 65,536 took twice as long on 1 thread.
+EVAL_CHUNK = 4096
 
 
 @dataclass(frozen=True)
 class MeshingConfig:
     """Args:
         resolution: fine grid nodes per axis over ``bounds``. (Default: 129)
-        coarse: nodes per axis of the first, dense level; (resolution − 1) must be a
-            multiple of (coarse − 1). (Default: 33)
+        coarse: nodes per axis of the first, dense level (:meth:`levels` lists them all).
+            (Default: 33)
         band: at each finer level, nodes are evaluated where the upsampled |f| is below
-            band × the previous level's spacing. (Default: 1.5)
+            band × the previous level's spacing. (Default: 1.25)
         bounds: the cube [lo, hi]³ meshed. (Default: (-1, 1))
     """
 
     resolution: int = 129
     coarse: int = 33
-    band: float = 1.5
+    band: float = 1.25
     bounds: tuple[float, float] = (-1.0, 1.0)
 
     def __post_init__(self):
-        if self.coarse < 2 or self.resolution < self.coarse or (self.resolution - 1) % (self.coarse - 1):
-            raise ValueError(f"resolution − 1 ({self.resolution - 1}) must be a multiple of coarse − 1 ({self.coarse - 1})")
+        if self.coarse < 2 or self.resolution < self.coarse:
+            raise ValueError(f"need 2 ≤ coarse ({self.coarse}) ≤ resolution ({self.resolution})")
+
+    def levels(self) -> list[int]:
+        """Nodes per axis of each level, coarse to fine: the fine grid's spacing doubled while
+        the level keeps at least ``coarse`` nodes, then ``coarse`` itself when not reached.
+
+        Why steps of 2 at the fine end: a level's band is set by the previous level's spacing,
+        so one step of 3 (33 → 97) evaluated 1.7× the nodes of 49 → 97 at the finest level.
+        """
+        out = [self.resolution]
+        while (out[-1] - 1) % 2 == 0 and (out[-1] - 1) // 2 + 1 >= self.coarse:
+            out.append((out[-1] - 1) // 2 + 1)
+        if out[-1] != self.coarse:
+            out.append(self.coarse)
+        return out[::-1]
 
 
 @dataclass
@@ -67,10 +82,12 @@ def sample_grid(field: Callable[[torch.Tensor], torch.Tensor], config: MeshingCo
                 device: torch.device | str = "cpu") -> tuple[torch.Tensor, int]:
     """The field on the fine grid, evaluated coarse-to-fine.
 
-    The resolution doubles level by level from ``coarse`` to ``resolution``; at each
-    level only the nodes whose upsampled value lies within ``band`` spacings of the
-    previous level from zero are evaluated, so the cost grows with the surface area,
-    not the volume.
+    The resolution grows level by level (:meth:`MeshingConfig.levels`) from ``coarse`` to
+    ``resolution``; at each level only the nodes whose upsampled value lies within ``band``
+    spacings of the previous level from zero are evaluated, so the cost grows with the
+    surface area, not the volume. Band 1.25 gave marching-cubes meshes identical to the
+    dense grid's for the 96 training codes and 24 random blends of them tried (97³ and 129³);
+    0.75 lost pieces of some.
 
     Args:
         field: maps (N, 3) points to (N,) values (negative inside).
@@ -82,16 +99,15 @@ def sample_grid(field: Callable[[torch.Tensor], torch.Tensor], config: MeshingCo
         field evaluations made.
     """
     lo, hi = config.bounds
-    n = config.coarse
+    levels = config.levels()
+    n = levels[0]
     axis = _grid(n, lo, hi)
     pts = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
     grid = _evaluate(field, pts, device).reshape(n, n, n)
     evaluated = pts.shape[0]
-    while n < config.resolution:
+    for n_next in levels[1:]:
         spacing = (hi - lo) / (n - 1)
-        n = min(2 * n - 1, config.resolution)
-        if (config.resolution - 1) % (n - 1):  # a last step by a factor other than 2
-            n = config.resolution
+        n = n_next
         grid = F.interpolate(grid[None, None], size=(n, n, n), mode="trilinear", align_corners=True)[0, 0]
         near = grid.abs() < config.band * spacing
         idx = near.nonzero()

@@ -1137,7 +1137,7 @@ def _decimate(vertices: torch.Tensor, faces: torch.Tensor, max_faces: int) -> tu
 
 
 def _meshing(resolution: int) -> MeshingConfig:
-    return MeshingConfig(resolution, 17 if (resolution - 1) % 16 == 0 else resolution)
+    return MeshingConfig(resolution, min(13, resolution))  # 97: levels 13, 25, 49, 97
 
 
 def resize_labels(labels: np.ndarray, max_side: int) -> np.ndarray:

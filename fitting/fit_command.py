@@ -172,7 +172,7 @@ def register(sub) -> None:
     p.add_argument("--labels", default="cihp", choices=("cihp", "lip", "atr", "simple"), help="label convention")
     p.add_argument("--instances", help="instance map PNG (0 background, k person k)")
     p.add_argument("--person", type=int, help="person id in the instance map (default: the largest)")
-    p.add_argument("--keypoints", help="OpenPose JSON (BODY_25)")
+    p.add_argument("--keypoints", help="OpenPose JSON (BODY_25, or COCO 18)")
     p.add_argument("--camera", help='CAMERA.json {"fx","fy","cx","cy","width","height"}; default: f = 1.2 × longer side, focal fitted')
     p.add_argument("--body-init", help="JSON with betas / pose / transl to start from")
     p.add_argument("--garments", default="auto", help="auto, upper, lower or upper,lower")

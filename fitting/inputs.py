@@ -25,6 +25,9 @@ BODY25_TO_LANDMARK = {
     20: "left_small_toe", 21: "left_heel", 22: "right_big_toe", 23: "right_small_toe", 24: "right_heel",
 }
 BODY25_POINTS = {**BODY25_TO_CMU, **BODY25_TO_LANDMARK}
+# OpenPose's COCO model (18 points per person) in BODY_25's numbering: the same points, without
+# MidHip (8) and the feet (19-24)
+COCO18_TO_BODY25 = (0, 1, 2, 3, 4, 5, 6, 7, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18)
 
 
 def _read_image(path: Path, what: str):
@@ -110,7 +113,8 @@ class Keypoints:
 
 
 def load_keypoints(path: str | Path, person_mask: np.ndarray | None = None) -> Keypoints:
-    """OpenPose JSON (``people[*].pose_keypoints_2d``, BODY_25) → the person's keypoints.
+    """OpenPose JSON (``people[*].pose_keypoints_2d``: BODY_25, or the COCO model's 18 points)
+    → the person's keypoints.
 
     With several people, the one whose confident keypoints fall most inside
     ``person_mask`` is used.
@@ -127,8 +131,10 @@ def load_keypoints(path: str | Path, person_mask: np.ndarray | None = None) -> K
     if not arrays:
         raise ValueError(f"{path}: no people in the keypoint file")
     for a in arrays:
-        if a.shape[0] < 15:
-            raise ValueError(f"{path}: expected BODY_25 keypoints (25 per person), got {a.shape[0]}")
+        if a.shape[0] not in (25, 18):
+            raise ValueError(f"{path}: expected BODY_25 (25 keypoints per person) or COCO (18), got {a.shape[0]}")
+        if a.shape[0] != arrays[0].shape[0]:
+            raise ValueError(f"{path}: people with {arrays[0].shape[0]} and {a.shape[0]} keypoints in one file")
         if not np.isfinite(a).all():
             raise ValueError(f"{path}: keypoints contain NaN or Inf")
 
@@ -143,7 +149,13 @@ def load_keypoints(path: str | Path, person_mask: np.ndarray | None = None) -> K
         return s
 
     best = max(arrays, key=score)
-    idx = sorted(i for i in BODY25_POINTS if i < len(best))
+    if best.shape[0] == 18:
+        body25 = np.zeros((25, 3))  # missing points get confidence 0
+        body25[list(COCO18_TO_BODY25)] = best
+        idx = sorted(i for i in BODY25_POINTS if i in COCO18_TO_BODY25)
+        best = body25
+    else:
+        idx = sorted(BODY25_POINTS)
     return Keypoints(xy=best[idx, :2].copy(), confidence=best[idx, 2].copy(), joints=tuple(BODY25_POINTS[i] for i in idx))
 
 

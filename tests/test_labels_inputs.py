@@ -83,6 +83,15 @@ def test_keypoints_camera_and_body_init(tmp_path):
     k = load_keypoints(kp, mask)
     assert k.xy.shape == (25, 2) and np.allclose(k.xy, 50.0) and "Hips" in k.joints
     assert k.joints[0] == "nose" and k.joints[-1] == "right_heel"  # BODY_25 0 and 24: surface landmarks
+    coco = a[[0, 1, 2, 3, 4, 5, 6, 7, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18]].copy()  # OpenPose's COCO-18
+    coco[8, :2] = (3.0, 4.0)  # RHip
+    kp.write_text(json.dumps({"people": [{"pose_keypoints_2d": coco.ravel().tolist()}]}))
+    k = load_keypoints(kp)
+    assert len(k.joints) == 18 and "Hips" not in k.joints and "right_heel" not in k.joints  # no MidHip, no feet
+    assert np.allclose(k.xy[k.joints.index("RightUpLeg")], (3.0, 4.0)) and k.joints[-1] == "left_ear"
+    kp.write_text(json.dumps({"people": [{"pose_keypoints_2d": a[:15].ravel().tolist()}]}))  # MPI-15
+    with pytest.raises(ValueError, match="BODY_25.*or COCO.*got 15"):
+        load_keypoints(kp)
     kp.write_text('{"people": []}')
     with pytest.raises(ValueError, match="no people"):
         load_keypoints(kp)

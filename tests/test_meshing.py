@@ -31,6 +31,29 @@ def test_thin_shell_is_found_by_the_coarse_level():
     assert (faces[:, 1].abs() - 0.02).abs().max() < 0.005
 
 
+def test_levels_halve_the_spacing_at_the_fine_end():
+    assert MeshingConfig(97, 13).levels() == [13, 25, 49, 97]
+    assert MeshingConfig(97, 17).levels() == [17, 25, 49, 97]
+    assert MeshingConfig(129, 17).levels() == [17, 33, 65, 129]
+    assert MeshingConfig(65, 65).levels() == [65]
+    assert MeshingConfig(100, 17).levels() == [17, 100]
+
+
+@pytest.mark.parametrize("garment_class", ["upper", "lower"])
+def test_narrow_band_keeps_every_sign_of_the_shipped_sdfs(garment_class):
+    """The band only skips nodes whose sign the upsampled coarser level already has right."""
+    from dig_models.garment_model import load_garment_model
+    from dig_models.meshing import sample_grid
+
+    gm = load_garment_model(garment_class, skinning=False)
+    for z in (gm.mean_latent, gm.latents[5]):
+        field = lambda p: gm.sdf(p, z)  # noqa: E731
+        dense, n_dense = sample_grid(field, MeshingConfig(65, 65))
+        band, n_band = sample_grid(field, MeshingConfig(65, 9))
+        assert torch.equal(dense > 0, band > 0)
+        assert n_band < 0.3 * n_dense
+
+
 def test_empty_level_set():
     m = extract_mesh(lambda p: p.norm(dim=-1) + 1.0, MeshingConfig(17, 17))
     assert m.vertices.shape == (0, 3) and m.faces.shape == (0, 3)
