@@ -97,6 +97,25 @@ with flips off: median 131 against 104 mm), although the fitted poses' prior ene
 below the true poses' (16–65): the prior, trained on 660 CMU poses, pulls towards its training
 poses.
 
+Session 15 (``ours_no_init``, the same 20 items re-fitted from session 14's inputs; out/eval_s14_noinit_final
+is session 14's final code, out/eval_s15_hinge this session's defaults, out/eval_s15_facing with
+``--set w_facing=3``):
+
+| fit | centred MVE mean / median (mm) | mean IoU | centred CD mean / median | feet orientation error | pelvis yaw |
+|---|---|---|---|---|---|
+| ours_no_init, session 14 | 150.3 / 103.8 | 0.894, 0.860 | 71.7, 147.3 / 47.7 | 42.3° / 28.7° | 17.1° |
+| ours_no_init, session 15 | 98.2 / 89.3 | 0.903, 0.894 | 29.4, 60.3 / 28.6 | 6.3° / 5.6° | 17.3° |
+| … with ``w_facing=3`` | 90.1 / 82.1 | 0.906, 0.894 | 29.1, 58.1 / 23.6 | 5.8° / 5.2° | 1.7° |
+
+(feet and yaw: ``benchmarks/body_error.py DIR --variant ours_no_init``.) Five items (001, 006,
+013, 017, 019) had a foot turned 120–177° from the truth: lifting a deeply bent knee by the
+smallest rotation onto the near point of the ankle's ray twisted the shin about itself; knees and
+elbows now turn about their hinge axis and a knee takes the far point when only that one bends
+it backwards (:func:`fitting.limbs.lift_bone`), and the depth flips use the hinge too. 16 of 20
+items better. What is left: arms pointing backwards fitted pointing forwards (006, 019: the
+right arm 110–120° off; its mirror is tried but the pose prior prefers arms in front), and the
+pelvis yaw (``FitConfig.w_facing``).
+
 Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks
 (so removing a variant's entry from an item's ``results.json`` redoes just that fit, and

@@ -47,12 +47,12 @@ iterations, this project's 2-core CPU machine while other jobs ran on it; second
 ±25 % with that load, and IoUs by ±0.05 between runs because drjit's scatter-add order is not
 deterministic):
 
-| | before | after (loaded) | session 3, idle | session 6, idle | session 8, idle | session 10, idle | session 11, idle | session 12, idle | session 14, idle |
-|---|---|---|---|---|---|---|---|---|---|
-| total | 370 s | 61–77 s | 53.2 s | 46.6 s | 60.3 s | 51.2 s | 67.3 s | 52.6 s | 66.5 s |
-| global / body / garments stages | 16 / 29 / 314 | 6–7 / 6–13 / 42–46 | 4.4 / 7.1 / 35.7 | 3.4 / 6.2 / 32.6 | 4.5 / 8.2 / 41.3 | 4.0 / 8.5 / 34.9 | 5.0 / 9.3 / 46.0 | 2.8 / 5.1 / 38.1 | 3.6 / 7.5 / 47.9 |
-| marching cubes / skinning MLPs / SDF | 61 / 38 / 33 | 9–10 / 11–15 / 0.6–0.8 | 8.2 / 8.9 / 0.6 | 8.1 / 6.2 / 2.4 | 11.0 / 8.0 / 3.0 | 7.9 / 4.5 / 2.6 | 11.6 / 5.3 / 3.6 | 12.3 / 5.5 / 3.3 | 14.3 / 6.6 / 3.8 |
-| render / backward / collision step | 32 / 154 / – | 10–14 / 23–30 / – | 7.2 / 18.5 / 0.9 | 6.6 / 15.2 / 0.8 | 8.4 / 18.8 / 1.0 | 7.6 / 19.0 / 0.9 | 9.0 / 24.7 / 1.7 | 7.7 / 14.0 / 1.5 | 9.3 / 19.6 / 1.8 |
+| | before | after (loaded) | session 3, idle | session 6, idle | session 8, idle | session 10, idle | session 11, idle | session 12, idle | session 14, idle | session 15, idle |
+|---|---|---|---|---|---|---|---|---|---|---|
+| total | 370 s | 61–77 s | 53.2 s | 46.6 s | 60.3 s | 51.2 s | 67.3 s | 52.6 s | 66.5 s | 58.8 s |
+| global / body / garments stages | 16 / 29 / 314 | 6–7 / 6–13 / 42–46 | 4.4 / 7.1 / 35.7 | 3.4 / 6.2 / 32.6 | 4.5 / 8.2 / 41.3 | 4.0 / 8.5 / 34.9 | 5.0 / 9.3 / 46.0 | 2.8 / 5.1 / 38.1 | 3.6 / 7.5 / 47.9 | 3.8 / 8.7 / 39.7 |
+| marching cubes / skinning MLPs / SDF | 61 / 38 / 33 | 9–10 / 11–15 / 0.6–0.8 | 8.2 / 8.9 / 0.6 | 8.1 / 6.2 / 2.4 | 11.0 / 8.0 / 3.0 | 7.9 / 4.5 / 2.6 | 11.6 / 5.3 / 3.6 | 12.3 / 5.5 / 3.3 | 14.3 / 6.6 / 3.8 | 8.0 / 6.2 / 3.5 |
+| render / backward / collision step | 32 / 154 / – | 10–14 / 23–30 / – | 7.2 / 18.5 / 0.9 | 6.6 / 15.2 / 0.8 | 8.4 / 18.8 / 1.0 | 7.6 / 19.0 / 0.9 | 9.0 / 24.7 / 1.7 | 7.7 / 14.0 / 1.5 | 9.3 / 19.6 / 1.8 | 9.9 / 19.0 / 1.6 |
 
 (The idle columns are ``benchmarks/fit.py --repeats 3``, median, on the example remade in
 session 3 with nothing else running; the closest-vertex baseline took 60.3 s, 46.2 s, 64.6 s
@@ -80,7 +80,13 @@ ea6ec97, a worktree; 59.6 s on this day's machine, 52.6 s in session 13): 66.5 s
 (in one fit of each, the latent search chose another upper candidate and the final meshes had
 16.4k / 28.7k vertices against 14.9k / 26.1k): with ``--set lift_limbs=False --set limb_flip_at=0 --set
 global_keypoints=all`` the same code took 62.5 s beside session 13's 64.5 s. The face and foot
-landmarks cost nothing measurable. The ghost-free session-4 SDFs give smaller shells, the likely reason for the faster
+landmarks cost nothing measurable. Session 15's column is the median of 3 fits interleaved with 3
+of session 14's code (commit bd96bb3, a worktree): 58.8 s (56.2 / 58.8 / 61.5 against 64.6 / 67.3 /
+61.8 s, ratio 0.87–0.99), from the narrow band's level schedule (:meth:`MeshingConfig.levels`: 97³
+in steps 13 → 25 → 49 → 97 instead of 17 → 33 → 97, band 1.25 instead of 1.5 spacings, the MLP
+in chunks of 4,096 points instead of 65,536): marching cubes 14.5 → 8.0 s, the same meshes (every
+grid sign equal to the dense grid's on the shipped SDFs); IoU body / upper / lower 0.81 / 0.85 /
+0.93 (session 14's code 0.80 / 0.84 / 0.92 in the same runs). The ghost-free session-4 SDFs give smaller shells, the likely reason for the faster
 extractions. Session 5 adds the latent search, 3.1–3.3 s, whose marching cubes and renders
 are in those rows too. Session 6's surface tracking evaluates f at every garment vertex in the
 forward pass: SDF 0.4 → 2.4 s.)
@@ -145,6 +151,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import roma
 
 from dig_models.body import BodyModel
 from dig_models.denormals import flush_denormals
@@ -296,6 +303,17 @@ class FitConfig:
             one, and refitted with flips off those 3 had a centred body MVE of 313 / 155 / 283 mm
             against 285 / 106 / 130 mm with them (IoU 0.820 / 0.888 / 0.892 against 0.808 / 0.886
             / 0.925). (Default: 0.3)
+        w_facing: without an initial pose, the ``global`` stage's weight of sin²(yaw) of the
+            pelvis, its turn about the camera's vertical away from facing the camera. Why: the
+            trunk's six keypoints hardly fix the yaw (a 30° turn shortens the shoulders and
+            hips by 13 %, as a smaller β does), and the global stage turned bodies that faced
+            the camera by 27–34° (items 004, 007, 009), which the body stage then kept. Session
+            15, ``dig eval-synthetic --n 20 --variants ours_no_init --set w_facing=3``: pelvis
+            yaw error 17.3° → 1.7°, centred MVE 98.2 → 90.1 mm (13 of 20 items better), mean
+            IoU 0.898 → 0.900. Off by default: every synthetic item faces the camera
+            (``dig data make`` zeroes the root orientation), so the gain is measured only where
+            the term's assumption holds, and a turned person would be pulled round by it (its
+            weight outgrows the keypoint term's at ~30°). (Default: 0)
     """
 
     iters: int = 150
@@ -346,6 +364,7 @@ class FitConfig:
     global_keypoints: str = "auto"
     limb_flip_at: float = 0.3
     lift_limbs: bool = True
+    w_facing: float = 0.0
 
     def __post_init__(self):
         if self.global_keypoints not in ("auto", "torso", "all"):
@@ -566,6 +585,7 @@ class Fitter:
             trunk_only = config.global_keypoints == "torso" or (config.global_keypoints == "auto"
                                                                  and (init or {}).get("pose") is None)
             self._kp_conf_global = self._kp_conf * torso if trunk_only else self._kp_conf
+        self._facing = config.w_facing if (init or {}).get("pose") is None else 0.0
         self._kp_sigma = config.keypoint_sigma
 
     def _level(self, w: int, h: int, spp: int, device: str):
@@ -830,6 +850,9 @@ class Fitter:
             conf = self._kp_conf_global if stage == "global" else self._kp_conf
             terms["keypoints"] = (c.w_keypoints * (conf * d2 * sigma2 / (d2 + sigma2)).sum()
                                   / c.keypoint_sigma ** 2 / len(d2))
+        if stage == "global" and self._facing > 0:
+            f = roma.rotvec_to_rotmat(p.pose[0, 0])[:, 2]  # the body's forward axis in the camera frame
+            terms["facing"] = self._facing * f[0] ** 2 / (f[0] ** 2 + f[2] ** 2 + 1e-12)
         if self.pose_prior is not None and stage != "global":
             terms["pose_prior"] = c.w_pose_prior * self.pose_prior.energy(p.pose).mean()
         if self.shape_prior is not None and stage != "global":
@@ -870,7 +893,7 @@ class Fitter:
     def lift_limbs(self) -> list[str]:
         """Turn each limb bone onto its child's keypoint ray (:func:`fitting.limbs.lift_bone`),
         parents first; bones whose two keypoints are not both confident stay. Returns the bones moved."""
-        from fitting.limbs import LIMBS, lift_bone, rotate_subtree
+        from fitting.limbs import HINGES, LIMBS, lift_bone, rotate_subtree
 
         p, b, moved = self.params, self.body, []
         names = self._kp_names or []
@@ -885,19 +908,34 @@ class Fitter:
                 u, v = self._kp_xy[k_c]
                 cam = self.camera
                 ray = torch.tensor([(float(u) - cam.cx) / (cam.fx * s), (float(v) - cam.cy) / (cam.fy * s), 1.0])
-                joints = b(p.betas, p.pose, p.transl).joints[0]
+                out = b(p.betas, p.pose, p.transl)
+                joints = out.joints[0]
                 ji, ci = b.joint_index(joint), b.joint_index(child)
-                q = lift_bone(joints[ji], joints[ci], ray)
+                hinge = self.hinge_axis(out, joint, child) if joint in HINGES else None
+                q = lift_bone(joints[ji], joints[ci], ray, hinge, HINGES.get(joint, 0))
                 p.pose.copy_(rotate_subtree(b, p.betas, p.pose.detach(), p.transl, ji, q))
                 moved.append(joint)
         logger.info("limbs lifted onto the keypoints: %s", ", ".join(moved) or "none")
         return moved
 
+    def hinge_axis(self, out, joint: str, child: str) -> torch.Tensor:
+        """(3,) the flexion axis of hinge ``joint`` (knee, elbow) in the camera frame: ⟂ the
+        bone joint → child and the body's forward direction in the rest pose, turned by the
+        parent bone's rotation G (:data:`fitting.limbs.HINGES`)."""
+        b = self.body
+        if getattr(self, "_rest_joints", None) is None:
+            zero = torch.zeros(1, b.num_joints, 3)
+            self._rest_joints = b(self.params.betas.detach(), zero, torch.zeros(1, 3)).joints[0]
+        rj = self._rest_joints
+        ji, ci = b.joint_index(joint), b.joint_index(child)
+        axis = torch.linalg.cross(rj[ci] - rj[ji], torch.tensor([0.0, 0.0, 1.0]))
+        return out.transforms[0, b.parents[ji], :3, :3] @ (axis / axis.norm())
+
     @torch.no_grad()
     def try_limb_flips(self, it: int) -> list[str]:
         """Score each limb's depth-mirrored alternatives (:mod:`fitting.limbs`) by the
         ``body`` stage's loss and keep the best, limb after limb; returns the flips made."""
-        from fitting.limbs import LIMBS, flip_rotation, minimal_rotation, rotate_subtree
+        from fitting.limbs import LIMBS, flip_rotation, hinge_rotation, rotate_subtree
 
         t0 = time.perf_counter()
         p, b = self.params, self.body
@@ -912,9 +950,10 @@ class Fitter:
         for (upper, child), (_, end) in LIMBS:
             ju, jc, je = (b.joint_index(n) for n in (upper, child, end))
             base = p.pose.detach().clone()
-            joints = b(p.betas, base, p.transl).joints[0]
+            out0 = b(p.betas, base, p.transl)
+            joints = out0.joints[0]
             d_l = joints[je] - joints[jc]
-            q_u, q_l = flip_rotation(joints[ju], joints[jc]), flip_rotation(joints[jc], joints[je])
+            q_u, q_l = flip_rotation(joints[ju], joints[jc]), flip_rotation(joints[jc], joints[je], self.hinge_axis(out0, child, end))
             targets = {"upper": (q_u, None), "lower": (None, q_l), "both": (q_u, q_l)}
             pick = None
             for what, (qu, ql) in targets.items():
@@ -923,9 +962,11 @@ class Fitter:
                 pose = base
                 if qu is not None:  # the upper bone mirrored, the lower keeps its own direction
                     pose = rotate_subtree(b, p.betas, pose, p.transl, ju, qu)
-                j2 = b(p.betas, pose, p.transl).joints[0]
+                out2 = b(p.betas, pose, p.transl)
+                j2 = out2.joints[0]
                 want = d_l if ql is None else ql @ d_l
-                pose = rotate_subtree(b, p.betas, pose, p.transl, jc, minimal_rotation(j2[je] - j2[jc], want))
+                pose = rotate_subtree(b, p.betas, pose, p.transl, jc,
+                                      hinge_rotation(j2[je] - j2[jc], want, self.hinge_axis(out2, child, end)))
                 p.pose.copy_(pose)
                 s = score()
                 logger.debug("limb flip %s %s: loss %.4f (best so far %.4f)", upper, what, s, best)

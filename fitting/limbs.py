@@ -19,7 +19,9 @@ A flip of bone j (joint j → its child c) moves the child to the other point of
 ray at the bone's length from the joint, so the bone's image stays and the child's depth
 relative to the joint changes sign (for a bone turned α out of the image plane, to about −α);
 the subtree below j turns rigidly with the bone, by the smallest rotation Q taking the old
-direction to the new one.
+direction to the new one. Knees and elbows turn about their hinge axis instead
+(:func:`hinge_rotation`; the axis ⟂ the bone and the body's forward direction in the rest
+pose, carried by the upper bone).
 """
 from __future__ import annotations
 
@@ -34,6 +36,11 @@ LIMBS = (
     (("LeftArm", "LeftForeArm"), ("LeftForeArm", "LeftHand")),
     (("RightArm", "RightForeArm"), ("RightForeArm", "RightHand")),
 )
+# the hinged joints (knees, elbows): their flexion axis in the rest pose is ⟂ the lower bone and
+# the body's forward direction (+z of the rest frame)
+# and which way they flex about that axis (+1: towards the front, as the elbows; −1: the knees)
+HINGES = {"LeftLeg": -1, "RightLeg": -1, "LeftForeArm": 1, "RightForeArm": 1}
+MAX_HYPEREXTENSION = 0.17  # rad (10°): how far a hinge may bend the wrong way
 MIN_OUT_OF_PLANE = 0.26  # sin 15°: a bone nearly parallel to the image plane has no distinct mirror
 
 
@@ -45,6 +52,27 @@ def minimal_rotation(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     if s < 1e-9:
         return torch.eye(3, dtype=a.dtype)
     return roma.rotvec_to_rotmat(axis / s * torch.atan2(s, c))
+
+
+def hinge_angle(a: torch.Tensor, b: torch.Tensor, axis: torch.Tensor) -> float:
+    """The signed angle (rad) about ``axis`` from ``a``'s projection ⟂ it to ``b``'s."""
+    axis = axis / axis.norm()
+    ap, bp = a - torch.dot(a, axis) * axis, b - torch.dot(b, axis) * axis
+    return float(torch.atan2(torch.dot(torch.linalg.cross(ap, bp), axis), torch.dot(ap, bp)))
+
+
+def hinge_rotation(a: torch.Tensor, b: torch.Tensor, axis: torch.Tensor) -> torch.Tensor:
+    """(3, 3) a rotation taking direction ``a`` to ``b`` mostly about the hinge ``axis``: the
+    turn about the axis between their projections ⟂ it, then the smallest rotation for the
+    rest. Why: a knee or elbow bending by ~150° is, as the smallest rotation, a turn about an
+    axis nearly along the bone's twist, and the lifted shin came out twisted by ~180° (the
+    foot pointing backwards) on deep squats."""
+    axis = axis / axis.norm()
+    ap, bp = a - torch.dot(a, axis) * axis, b - torch.dot(b, axis) * axis
+    if ap.norm() < 1e-6 or bp.norm() < 1e-6:  # a bone along the axis: no hinge angle
+        return minimal_rotation(a, b)
+    r1 = roma.rotvec_to_rotmat(axis * hinge_angle(a, b, axis))
+    return minimal_rotation(r1 @ a, b) @ r1
 
 
 def rotate_subtree(body, betas, pose, transl, joint: int, q: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
@@ -68,27 +96,41 @@ def rotate_subtree(body, betas, pose, transl, joint: int, q: torch.Tensor, eps: 
     return out
 
 
-def lift_bone(joint_pos: torch.Tensor, child_pos: torch.Tensor, ray: torch.Tensor) -> torch.Tensor:
-    """(3, 3) the smallest rotation about the joint that puts the child on ``ray`` (a direction
-    from the camera at the origin) at its bone length from the joint, at the point nearer the
-    camera; when the ray passes farther than the bone reaches, towards the ray's closest point."""
+def lift_bone(joint_pos: torch.Tensor, child_pos: torch.Tensor, ray: torch.Tensor,
+              hinge: torch.Tensor | None = None, bend: int = 0) -> torch.Tensor:
+    """(3, 3) the smallest rotation about the joint (or, with a ``hinge`` axis, the
+    :func:`hinge_rotation`) that puts the child on ``ray`` (a direction from the camera at the
+    origin) at its bone length from the joint; when the ray passes farther than the bone
+    reaches, towards the ray's closest point.
+
+    Of the ray's two such points the one nearer the camera, unless ``bend`` (+1: the joint
+    flexes towards +(hinge × bone), as an elbow forwards; −1: the other way, as a knee) says
+    only the farther one is reached by flexing from the bone's current (straight) direction:
+    a squatting person's ankles lie behind the knees, farther from the camera."""
     d = child_pos - joint_pos
     u = ray / ray.norm()
     along = torch.dot(u, joint_pos)
     disc = along ** 2 - joint_pos.dot(joint_pos) + d.dot(d)
-    t = along - torch.sqrt(disc) if disc > 0 else along
-    return minimal_rotation(d, t * u - joint_pos)
+    points = [along - torch.sqrt(disc), along + torch.sqrt(disc)] if disc > 0 else [along]
+    target = points[0] * u - joint_pos
+    if hinge is not None and bend and len(points) == 2:
+        flex = [bend * hinge_angle(d, t * u - joint_pos, hinge) for t in points]
+        if flex[0] < -MAX_HYPEREXTENSION and flex[1] >= -MAX_HYPEREXTENSION:
+            target = points[1] * u - joint_pos
+    return minimal_rotation(d, target) if hinge is None else hinge_rotation(d, target, hinge)
 
 
-def flip_rotation(joint_pos: torch.Tensor, child_pos: torch.Tensor) -> torch.Tensor | None:
+def flip_rotation(joint_pos: torch.Tensor, child_pos: torch.Tensor,
+                  hinge: torch.Tensor | None = None) -> torch.Tensor | None:
     """(3, 3) Q that mirrors the bone joint → child in depth (camera at the origin): the child
     moves to the other point of its own viewing ray at the bone's length from the joint, so its
-    image position is kept exactly. None when the bone lies within 15° of the image plane
-    (seen from the child, the two points are nearly one)."""
+    image position is kept exactly (by the :func:`hinge_rotation` about ``hinge`` when given).
+    None when the bone lies within 15° of the image plane (seen from the child, the two points
+    are nearly one)."""
     d = child_pos - joint_pos
     u = child_pos / child_pos.norm()
     t = child_pos.norm()
     t_other = 2 * torch.dot(u, joint_pos) - t  # the ray's second intersection with the sphere |x − joint| = |d|
     if abs(float(t - t_other)) < 2 * MIN_OUT_OF_PLANE * float(d.norm()):
         return None
-    return minimal_rotation(d, t_other * u - joint_pos)
+    return minimal_rotation(d, t_other * u - joint_pos) if hinge is None else hinge_rotation(d, t_other * u - joint_pos, hinge)

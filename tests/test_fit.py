@@ -407,6 +407,24 @@ def test_global_stage_keypoints_follow_the_initial_pose(anny_body):
         FitConfig(global_keypoints="limbs")
 
 
+def test_facing_term_is_the_pelvis_yaw(anny_body):
+    """w_facing · sin²(yaw) in the global stage, without an initial pose only; pitch is free."""
+    target = torch.zeros(64, 64, 3)
+    target[20:50, 25:40, 0] = 1.0
+    for yaw, pitch in ((0.5, 0.0), (0.5, 0.4), (0.0, 0.4)):
+        pose, transl = upright()  # leaning by `pitch`, then turned by `yaw` about the camera's vertical
+        turn = roma.rotvec_to_rotmat(torch.tensor([0.0, yaw, 0.0])) @ roma.rotvec_to_rotmat(torch.tensor([pitch, 0.0, 0.0]))
+        pose[0, 0] = roma.rotmat_to_rotvec(turn @ roma.rotvec_to_rotmat(pose[0, 0]))
+        for init, weight in ((None, 2.0), ({"pose": pose[0].numpy()}, 0.0)):
+            f = Fitter(anny_body, {}, target, CAM, FitConfig(w_facing=2.0), init=init)
+            f.params.pose.data.copy_(pose)
+            out = anny_body(f.params.betas, f.params.pose, f.params.transl)
+            _, terms = f.loss("global", out, f.coarse_target)
+            assert terms.get("facing", 0.0) == pytest.approx(weight * math.sin(yaw) ** 2, abs=1e-5)
+            _, terms = f.loss("body", out, f.coarse_target)
+            assert "facing" not in terms
+
+
 def test_limb_flip_kept_when_the_loss_prefers_it(anny_body):
     """A thigh raised away from the camera and the same thigh raised towards it look alike; with
     a pose energy that prefers knees in front of the hips, try_limb_flips takes the mirrored

@@ -1,4 +1,5 @@
 """Depth-flip hypotheses: the mirrored bone keeps its image position and turns its subtree rigidly."""
+import numpy as np
 import roma
 import torch
 
@@ -60,3 +61,67 @@ def test_lift_bone_puts_the_child_on_its_keypoint_ray():
     d = lift_bone(joint, child, far) @ (child - joint)
     c = torch.dot(far / far.norm(), joint) * far / far.norm()
     assert torch.allclose(d / d.norm(), (c - joint) / (c - joint).norm(), atol=1e-5)
+
+
+def test_hinge_rotation_turns_about_the_hinge():
+    from fitting.limbs import hinge_rotation
+
+    axis = torch.tensor([1.0, 0.0, 0.0])
+    a = torch.tensor([0.0, 1.0, 0.0])
+    b = torch.tensor([0.0, -0.8, -0.6])  # in the hinge plane, ~143° away: the smallest rotation's axis is not x
+    q = hinge_rotation(a, b, axis)
+    assert torch.allclose(q @ a, b, atol=1e-6) and torch.allclose(q @ axis, axis, atol=1e-6)
+    off = torch.tensor([0.2, -0.8, -0.6])  # out of the plane: the rest by the smallest rotation
+    q = hinge_rotation(a, off, axis)
+    assert torch.allclose(q @ a, off / off.norm(), atol=1e-6)
+    assert torch.dot(q @ axis, axis) > 0.97  # the axis itself barely turns
+
+
+def test_lift_bone_bends_a_hinge_the_anatomical_way():
+    """A knee (flexing backwards) takes the far point of its ray when only that one is reached by
+    flexing; an elbow-like hinge (flexing forwards) keeps the near one."""
+    from fitting.limbs import lift_bone
+
+    knee, ankle = torch.tensor([0.1, 0.0, 3.0]), torch.tensor([0.1, 0.45, 3.0])  # camera frame, y down
+    behind = knee + 0.45 * torch.tensor([0.0, 0.5, 0.75 ** 0.5])  # the shin bent 60° backwards (+z: away)
+    axis = torch.tensor([-1.0, 0.0, 0.0])  # axis × bone points to the front (−z, towards the camera)
+    new = knee + lift_bone(knee, ankle, behind, axis, bend=-1) @ (ankle - knee)
+    assert torch.allclose(new, behind, atol=1e-5)
+    near = knee + lift_bone(knee, ankle, behind, axis, bend=1) @ (ankle - knee)
+    assert near[2] < 3.0 and torch.allclose(near / near.norm(), behind / behind.norm(), atol=1e-5)
+
+
+def test_lifted_squat_keeps_the_shin_untwisted(anny_body):
+    """A deep knee bend lifted from the rest pose: the shin's global orientation ends near the
+    truth's (the smallest rotation to the near point left it 142° off, the foot backwards)."""
+    from fitting.fit import FitConfig, Fitter
+    from fitting.camera import Camera
+    from fitting.inputs import BODY25_POINTS, Keypoints
+    from fitting.synthetic import openpose_json
+
+    b = anny_body
+    cam = Camera(300.0, 300.0, 64.0, 64.0, 128, 128)
+    pose = torch.zeros(1, b.num_joints, 3)
+    pose[0, 0] = torch.tensor([torch.pi, 0.0, 0.0])
+    transl = torch.tensor([[0.0, 0.1, 4.0]])
+    pose[0, b.joint_index("RightUpLeg")] = torch.tensor([-1.3, 0.0, 0.0])  # thigh forwards
+    pose[0, b.joint_index("RightLeg")] = torch.tensor([2.3, 0.0, 0.0])  # knee bent 132°: ankle behind it
+    with torch.no_grad():
+        out = b(None, pose, transl)
+    kp = np.asarray(openpose_json(out, b, cam)["people"][0]["pose_keypoints_2d"]).reshape(25, 3)
+    idx = sorted(BODY25_POINTS)
+    keypoints = Keypoints(kp[idx, :2], kp[idx, 2], tuple(BODY25_POINTS[i] for i in idx))
+    target = torch.zeros(128, 128, 3)
+    target[20:110, 40:90, 0] = 1.0
+    f = Fitter(b, {}, target, cam, FitConfig(), keypoints=keypoints, init={"transl": transl[0].numpy()})
+    f.params.pose.data[0, 0] = pose[0, 0]
+    shin = b.joint_index("RightLeg")
+
+    def shin_error():
+        with torch.no_grad():
+            g = b(f.params.betas, f.params.pose, f.params.transl).transforms[0, shin, :3, :3]
+        return float(torch.rad2deg(roma.rotmat_geodesic_distance(g, out.transforms[0, shin, :3, :3])))
+
+    before = shin_error()
+    f.lift_limbs()
+    assert before > 45.0 and shin_error() < 25.0, (before, shin_error())  # without the hinge: 142°
