@@ -124,6 +124,7 @@ each item's results are written atomically, and a rerun fits only the variants a
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import replace
 from pathlib import Path
@@ -227,10 +228,12 @@ def truth_metrics(truth: dict, garment: str, body) -> dict:
 def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resolution: int,
              variants: tuple[str, ...] = DEFAULT_VARIANTS, latent_search: bool = True,
              surface_tracking: bool = True, overrides: dict | None = None,
-             only: tuple[int, ...] | None = None) -> dict:
+             only: tuple[int, ...] | None = None, max_yaw: float = 0.0) -> dict:
     """Fit and score the first ``n`` picked frames (``only``: just these item numbers of them,
     numbered as in a full run, so their folders and seeds are the same); writes ``results.json``
-    and ``table.md`` over the items fitted in this call."""
+    and ``table.md`` over the items fitted in this call. ``max_yaw`` (degrees): each item's
+    person is turned about the vertical by a seeded uniform angle in ±max_yaw (0: facing the
+    camera, as the draped data are)."""
     import torch
     from tqdm import tqdm
 
@@ -256,9 +259,11 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
 
     # the weights too: resuming a folder after the shipped weights changed would mix two models
     wanted = {"latent_search": latent_search, "surface_tracking": surface_tracking, "weights": weights_fingerprint(),
-              "overrides": json.loads(json.dumps(overrides))}  # as settings.json reads back (tuples → lists)
+              "overrides": json.loads(json.dumps(overrides)),  # as settings.json reads back (tuples → lists)
+              "max_yaw": float(max_yaw)}
     if settings.is_file():  # resumed: the items already fitted must have been fitted the same way
         before = json.loads(settings.read_text())
+        before.setdefault("max_yaw", 0.0)  # folders from before the option: every person faced the camera
         for key, value in wanted.items():  # a key the folder does not record predates it: not checked
             if key in before and before[key] != value:
                 raise ValueError(f"{settings}: this folder was fitted with {key}={before[key]}, this run has "
@@ -290,15 +295,17 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
         garment = seq.garment["class"]
         f = seq.frames
         sl = slice(frame, frame + 1)
+        yaw = float(np.random.default_rng([seed, k, 7]).uniform(-max_yaw, max_yaw)) if max_yaw else 0.0
         fr = render_frame(body, torch.as_tensor(f["betas"][sl]), torch.as_tensor(f["pose"][sl]),
                           torch.as_tensor(f["transl"][sl]), {garment: (f["garment_vertices"][frame], seq.template_faces)},
-                          camera)
+                          camera, yaw=math.radians(yaw))
         save_frame(fr, item)
         truth = dict(np.load(item / "truth.npz"))
         _atomic_json(item / "init_perturbed.json", perturbed_init(truth, seed + k))
         _atomic_json(item / "init_truth.json", {"betas": truth["betas"][0].tolist(), "pose": truth["pose"][0].tolist(),
                                                 "transl": truth["transl"][0].tolist()})
         rec = rec or {"item": item.name, "sequence": seq_id, "frame": frame, "garment": garment}
+        rec["yaw_deg"] = yaw
         rec["truth"] = truth_metrics(truth, garment, body)
         for variant in todo:
             joint = variant in ("ours", "ours_no_init")  # body fitted too, from the keypoints and masks
@@ -383,7 +390,7 @@ def _cmd(args) -> int:
 
     summary = run_eval(args.n, args.out, args.data, args.iters, args.seed, args.resolution, variants,
                        latent_search=not args.no_latent_search, surface_tracking=not args.no_surface_tracking,
-                       overrides=config_overrides(args.set), only=_item_numbers(args.items))
+                       overrides=config_overrides(args.set), only=_item_numbers(args.items), max_yaw=args.max_yaw)
     print(table_markdown(summary, summary["n_items"]))
     return 0
 
@@ -439,4 +446,7 @@ def register(sub) -> None:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a fitting.fit.FitConfig field for every fit (e.g. --set garment_lr_final=0.1), "
                         "for an A/B; recorded in the folder's settings.json")
+    p.add_argument("--max-yaw", type=float, default=0.0, metavar="DEG",
+                   help="turn each item's person about the vertical by a seeded random angle within ±DEG degrees "
+                        "(default 0: facing the camera, as the draped data are)")
     p.set_defaults(func=_cmd)

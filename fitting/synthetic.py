@@ -50,11 +50,20 @@ class SyntheticFrame:
     transl: torch.Tensor
 
 
+def camera_rotation(yaw: float = 0.0, dtype=torch.float32) -> torch.Tensor:
+    """(3, 3) world (the body model's y-up frame) → camera: the body turned by ``yaw`` radians
+    about its vertical, then the half turn about x that makes it face the camera."""
+    return (roma.rotvec_to_rotmat(torch.tensor(CAMERA_FLIP, dtype=dtype))
+            @ roma.rotvec_to_rotmat(torch.tensor([0.0, yaw, 0.0], dtype=dtype)))
+
+
 def to_camera_frame(pose: torch.Tensor, transl: torch.Tensor, distance: float,
-                    offset: tuple[float, float] = (0.0, 0.0)) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                    offset: tuple[float, float] = (0.0, 0.0),
+                    yaw: float = 0.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Body parameters placing the body ``distance`` metres in front of the camera (shifted by
-    ``offset`` in camera x, y), and the rigid map (R, t) applied to world points: p_cam = R p + t."""
-    r = roma.rotvec_to_rotmat(torch.tensor(CAMERA_FLIP, dtype=pose.dtype))
+    ``offset`` in camera x, y; turned by ``yaw`` about its vertical), and the rigid map (R, t)
+    applied to world points: p_cam = R p + t."""
+    r = camera_rotation(yaw, pose.dtype)
     t = torch.tensor([offset[0], offset[1], distance], dtype=pose.dtype)
     new_pose = pose.clone()
     new_pose[:, 0] = roma.rotmat_to_rotvec(r @ roma.rotvec_to_rotmat(pose[:, 0]))
@@ -121,14 +130,15 @@ def _landmarks_seen(out: BodyOutput, body: BodyModel) -> dict[str, bool]:
 
 def render_frame(body: BodyModel, betas: torch.Tensor, pose: torch.Tensor, transl: torch.Tensor,
                  garments_world: dict[str, tuple[np.ndarray, np.ndarray]], camera: Camera,
-                 distance: float | None = None, spp: int = 64, fill: float = 0.85) -> SyntheticFrame:
-    """Render one draped frame (world = the body model's frame) as fitting input.
+                 distance: float | None = None, spp: int = 64, fill: float = 0.85, yaw: float = 0.0) -> SyntheticFrame:
+    """Render one draped frame (world = the body model's frame) as fitting input, the person
+    turned by ``yaw`` radians about the vertical from facing the camera.
 
     ``distance`` None frames the person: centred, its bounding box (body and garments) filling
     ``fill`` of the image's height or width, whichever binds first."""
     offset = (0.0, 0.0)
     if distance is None:
-        r0 = roma.rotvec_to_rotmat(torch.tensor(CAMERA_FLIP, dtype=torch.float32))
+        r0 = camera_rotation(yaw)
         with torch.no_grad():
             pts = [body(betas.float(), pose.float(), transl.float()).vertices[0]]
         pts += [torch.as_tensor(v, dtype=torch.float32) for v, _ in garments_world.values()]
@@ -140,7 +150,7 @@ def render_frame(body: BodyModel, betas: torch.Tensor, pose: torch.Tensor, trans
                                camera.fx * float(hi[0] - lo[0]) / (fill * camera.width))
         offset = (float(-c[0]) + (camera.cx - camera.width / 2) * distance / camera.fx,
                   float(-c[1]) + (camera.cy - camera.height / 2) * distance / camera.fy)
-    pose_c, transl_c, r, t = to_camera_frame(pose.float(), transl.float(), distance, offset)
+    pose_c, transl_c, r, t = to_camera_frame(pose.float(), transl.float(), distance, offset, yaw)
     with torch.no_grad():
         out = body(betas.float(), pose_c, transl_c)
     garments = {k: (torch.as_tensor(v, dtype=torch.float32) @ r.T + t, torch.as_tensor(f, dtype=torch.int64))

@@ -33,6 +33,7 @@ def test_eval_synthetic_fits_and_fills_in_missing_variants(one_item_data, tiny_w
     assert np.isfinite(r["cd_1e4"]) and 0.0 <= r["ir"] <= 100.0 and set(r["iou"]) == {"body", "upper"}
     assert r["cd_centred_1e4"] == pytest.approx(r["cd_1e4"], rel=1e-4)  # the true body: nothing to centre
     assert rec["init_mve_mm"] > rec["init_mve_centred_mm"] > 0.0  # the perturbed start, raw and centred
+    assert rec["yaw_deg"] == 0.0  # facing the camera unless --max-yaw
     # the truth row: the simulated garment's IR on its own body, by the same metric code
     from dig_models.metrics import interpenetration_ratio
     t = np.load(item / "truth.npz")
@@ -61,6 +62,8 @@ def test_eval_synthetic_fits_and_fills_in_missing_variants(one_item_data, tiny_w
         run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48, latent_search=False)
     with pytest.raises(ValueError, match="surface_tracking=True"):
         run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48, surface_tracking=False)
+    with pytest.raises(ValueError, match="max_yaw=0.0"):  # nor with turned people
+        run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48, max_yaw=30.0)
     # nor with other weights: the folder records their fingerprint
     import shutil
 

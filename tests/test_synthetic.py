@@ -1,5 +1,8 @@
 """Synthetic fitting inputs: camera placement, CIHP label maps, keypoints."""
+import math
+
 import numpy as np
+import pytest
 import torch
 
 from fitting.camera import Camera
@@ -19,6 +22,13 @@ def test_camera_placement_is_a_rigid_map(anny_body):
     assert cam[:, 2].min() > 1.5  # in front of the camera
     head, feet = cam[:, 1].min(), cam[:, 1].max()
     assert head < 0 < feet  # upright: head at the top of the image (y down)
+    zero = torch.zeros(1, 31, 3)
+    for yaw in (0.0, 0.6, -1.0):  # turned about the vertical: the pelvis' forward axis heads `yaw` off the camera's −z
+        pose_c, transl_c, r, t = to_camera_frame(zero, transl, 2.5, yaw=yaw)
+        f = anny_body(None, pose_c, transl_c).transforms[0, 0, :3, :3][:, 2]
+        assert abs(f[1]) < 1e-6 and math.atan2(float(f[0]), float(-f[2])) == pytest.approx(yaw, abs=1e-5)
+        assert torch.allclose(anny_body(None, zero, transl).vertices[0] @ r.T + t,
+                              anny_body(None, pose_c, transl_c).vertices[0], atol=1e-5)
 
 
 def test_label_map_and_keypoints(anny_body, tmp_path):
