@@ -105,16 +105,21 @@ is session 14's final code, out/eval_s15_hinge this session's defaults, out/eval
 |---|---|---|---|---|---|
 | ours_no_init, session 14 | 150.3 / 103.8 | 0.894, 0.860 | 71.7, 147.3 / 47.7 | 42.3° / 28.7° | 17.1° |
 | ours_no_init, session 15 | 98.2 / 89.3 | 0.903, 0.894 | 29.4, 60.3 / 28.6 | 6.3° / 5.6° | 17.3° |
-| … with ``w_facing=3`` | 90.1 / 82.1 | 0.906, 0.894 | 29.1, 58.1 / 23.6 | 5.8° / 5.2° | 1.7° |
+| … with ``w_facing=3`` (the default since) | 90.1 / 82.1 | 0.906, 0.894 | 29.1, 58.1 / 23.6 | 5.8° / 5.2° | 1.7° |
+| turned ±36° (``--max-yaw 45``), ``w_facing=0`` | 110.2 / 103.4 | 0.866, 0.889 | 40.4, 59.6 / 37.9 | 5.1° / 7.1° | 24.1° |
+| turned ±36°, ``w_facing=3`` | 93.2 / 80.5 | 0.885, 0.889 | 28.6, 50.5 / 18.4 | 4.9° / 6.5° | 15.7° |
 
-(feet and yaw: ``benchmarks/body_error.py DIR --variant ours_no_init``.) Five items (001, 006,
+(feet and yaw: ``benchmarks/body_error.py DIR --variant ours_no_init``; the turned rows:
+out/eval_s15_yaw45 and out/eval_s15_yaw45_facing, ``--max-yaw 45`` drew turns of −36° to +25°.) Five items (001, 006,
 013, 017, 019) had a foot turned 120–177° from the truth: lifting a deeply bent knee by the
 smallest rotation onto the near point of the ankle's ray twisted the shin about itself; knees and
 elbows now turn about their hinge axis and a knee takes the far point when only that one bends
 it backwards (:func:`fitting.limbs.lift_bone`), and the depth flips use the hinge too. 16 of 20
 items better. What is left: arms pointing backwards fitted pointing forwards (006, 019: the
 right arm 110–120° off; its mirror is tried but the pose prior prefers arms in front), and the
-pelvis yaw (``FitConfig.w_facing``).
+pelvis yaw: the trunk's keypoints turned bodies by ±30° whichever way they faced, and
+``FitConfig.w_facing`` (the global stage pulled towards facing the camera, the body stage free)
+helps on turned people too.
 
 Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks

@@ -82,7 +82,8 @@ ea6ec97, a worktree; 59.6 s on this day's machine, 52.6 s in session 13): 66.5 s
 global_keypoints=all`` the same code took 62.5 s beside session 13's 64.5 s. The face and foot
 landmarks cost nothing measurable. Session 15's column is the median of 3 fits interleaved with 3
 of session 14's code (commit bd96bb3, a worktree): 58.8 s (56.2 / 58.8 / 61.5 against 64.6 / 67.3 /
-61.8 s, ratio 0.87–0.99), from the narrow band's level schedule (:meth:`MeshingConfig.levels`: 97³
+61.8 s, ratio 0.87–0.99; with the hinged lifting and ``w_facing`` added later, one more pair gave
+57.0 against 69.4 s), from the narrow band's level schedule (:meth:`MeshingConfig.levels`: 97³
 in steps 13 → 25 → 49 → 97 instead of 17 → 33 → 97, band 1.25 instead of 1.5 spacings, the MLP
 in chunks of 4,096 points instead of 65,536): marching cubes 14.5 → 8.0 s, the same meshes (every
 grid sign equal to the dense grid's on the shipped SDFs); IoU body / upper / lower 0.81 / 0.85 /
@@ -307,13 +308,13 @@ class FitConfig:
             pelvis, its turn about the camera's vertical away from facing the camera. Why: the
             trunk's six keypoints hardly fix the yaw (a 30° turn shortens the shoulders and
             hips by 13 %, as a smaller β does), and the global stage turned bodies that faced
-            the camera by 27–34° (items 004, 007, 009), which the body stage then kept. Session
-            15, ``dig eval-synthetic --n 20 --variants ours_no_init --set w_facing=3``: pelvis
-            yaw error 17.3° → 1.7°, centred MVE 98.2 → 90.1 mm (13 of 20 items better), mean
-            IoU 0.898 → 0.900. Off by default: every synthetic item faces the camera
-            (``dig data make`` zeroes the root orientation), so the gain is measured only where
-            the term's assumption holds, and a turned person would be pulled round by it (its
-            weight outgrows the keypoint term's at ~30°). (Default: 0)
+            the camera by 27–34° (items 004, 007, 009), which the body stage then kept; the
+            body stage (silhouette, all keypoints) is free to turn the body. Session 15,
+            ``dig eval-synthetic --n 20 --variants ours_no_init``, 0 against 3: people facing
+            the camera (as the draped data are), pelvis yaw error 17.3° → 1.7°, centred MVE
+            98.2 → 90.1 mm (13 of 20 items better), mean IoU 0.898 → 0.900; people turned by up
+            to ±36° (``--max-yaw 45``), yaw error 24.1° → 15.7°, centred MVE 110.2 → 93.2 mm
+            (12 of 20 better), mean IoU 0.877 → 0.887. 0: off. (Default: 3)
     """
 
     iters: int = 150
@@ -364,7 +365,7 @@ class FitConfig:
     global_keypoints: str = "auto"
     limb_flip_at: float = 0.3
     lift_limbs: bool = True
-    w_facing: float = 0.0
+    w_facing: float = 3.0
 
     def __post_init__(self):
         if self.global_keypoints not in ("auto", "torso", "all"):
