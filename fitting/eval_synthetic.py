@@ -119,7 +119,9 @@ items better. What is left: arms pointing backwards fitted pointing forwards (00
 right arm 110–120° off; its mirror is tried but the pose prior prefers arms in front), and the
 pelvis yaw: the trunk's keypoints turned bodies by ±30° whichever way they faced, and
 ``FitConfig.w_facing`` (the global stage pulled towards facing the camera, the body stage free)
-helps on turned people too.
+helps on turned people too. ``ours`` (perturbed start, out/eval_s15_ours): centred MVE 49.5 /
+51.2 mm, mean IoU 0.915 / 0.900, centred CD 13.02 / 21.66, IR 0.30 / 0.49 % — session 14's within
+noise (no flip kept, and the lifting and the facing term only run without an initial pose).
 
 Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks
