@@ -86,8 +86,8 @@ def sample_grid(field: Callable[[torch.Tensor], torch.Tensor], config: MeshingCo
     ``resolution``; at each level only the nodes whose upsampled value lies within ``band``
     spacings of the previous level from zero are evaluated, so the cost grows with the
     surface area, not the volume. Band 1.25 gave marching-cubes meshes identical to the
-    dense grid's for the 96 training codes and 24 random blends of them tried (97³ and 129³);
-    0.75 lost pieces of some.
+    dense grid's for every code tried of the shipped SDFs: at 97³ the mean and 16 training codes
+    per class and 24 noisy blends of them, at 129³ 8 of the blends; 0.75 lost pieces of some.
 
     Args:
         field: maps (N, 3) points to (N,) values (negative inside).

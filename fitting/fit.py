@@ -151,8 +151,8 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import torch
 import roma
+import torch
 
 from dig_models.body import BodyModel
 from dig_models.denormals import flush_denormals
@@ -924,10 +924,7 @@ class Fitter:
         bone joint → child and the body's forward direction in the rest pose, turned by the
         parent bone's rotation G (:data:`fitting.limbs.HINGES`)."""
         b = self.body
-        if getattr(self, "_rest_joints", None) is None:
-            zero = torch.zeros(1, b.num_joints, 3)
-            self._rest_joints = b(self.params.betas.detach(), zero, torch.zeros(1, 3)).joints[0]
-        rj = self._rest_joints
+        rj = b(self.params.betas.detach(), torch.zeros(1, b.num_joints, 3), torch.zeros(1, 3)).joints[0]
         ji, ci = b.joint_index(joint), b.joint_index(child)
         axis = torch.linalg.cross(rj[ci] - rj[ji], torch.tensor([0.0, 0.0, 1.0]))
         return out.transforms[0, b.parents[ji], :3, :3] @ (axis / axis.norm())
