@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 
 # Points evaluated per network call: bounds peak memory of the MLP activations, and keeps
-# each layer's activations (4096 × 128 floats) in cache: 65,536 took twice as long on 1 thread.
+# each layer's activations (4096 × 128 floats) in cache: 65,536 took 1.2–1.3× as long on 1 thread.
 EVAL_CHUNK = 4096
 
 

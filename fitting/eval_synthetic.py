@@ -98,13 +98,13 @@ below the true poses' (16–65): the prior, trained on 660 CMU poses, pulls towa
 poses.
 
 Session 15 (``ours_no_init``, the same 20 items re-fitted from session 14's inputs; out/eval_s14_noinit_final
-is session 14's final code, out/eval_s15_hinge this session's defaults, out/eval_s15_facing with
-``--set w_facing=3``):
+is session 14's final code, out/eval_s15_hinge this session's hinged lifting with ``--set
+w_facing=0``, out/eval_s15_facing with ``--set w_facing=3``, the default since):
 
 | fit | centred MVE mean / median (mm) | mean IoU | centred CD mean / median | feet orientation error | pelvis yaw |
 |---|---|---|---|---|---|
 | ours_no_init, session 14 | 150.3 / 103.8 | 0.894, 0.860 | 71.7, 147.3 / 47.7 | 42.3° / 28.7° | 17.1° |
-| ours_no_init, session 15 | 98.2 / 89.3 | 0.903, 0.894 | 29.4, 60.3 / 28.6 | 6.3° / 5.6° | 17.3° |
+| ours_no_init, session 15, ``w_facing=0`` | 98.2 / 89.3 | 0.903, 0.894 | 29.4, 60.3 / 28.6 | 6.3° / 5.6° | 17.3° |
 | … with ``w_facing=3`` (the default since) | 90.1 / 82.1 | 0.906, 0.894 | 29.1, 58.1 / 23.6 | 5.8° / 5.2° | 1.7° |
 | turned ±36° (``--max-yaw 45``), ``w_facing=0`` | 110.2 / 103.4 | 0.866, 0.889 | 40.4, 59.6 / 37.9 | 5.1° / 7.1° | 24.1° |
 | turned ±36°, ``w_facing=3`` | 93.2 / 80.5 | 0.885, 0.889 | 28.6, 50.5 / 18.4 | 4.9° / 6.5° | 15.7° |
@@ -257,6 +257,8 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
     bad = [k for k in (only or ()) if not 0 <= k < n]
     if bad:  # before the folder is made: a bad --items leaves nothing behind
         raise ValueError(f"--items {bad[0]}: outside the {n} items of --n {n} (0 to {n - 1})")
+    if not 0.0 <= max_yaw <= 180.0:  # NaN fails too
+        raise ValueError(f"--max-yaw {max_yaw}: expected degrees from 0 to 180")
     body = load_body_model("anny")
     overrides = dict(overrides or {})
     cfg = replace(FitConfig(seed=seed, resolution=resolution, latent_search=latent_search,

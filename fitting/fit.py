@@ -307,8 +307,10 @@ class FitConfig:
         w_facing: without an initial pose, the ``global`` stage's weight of sin²(yaw) of the
             pelvis, its turn about the camera's vertical away from facing the camera. Why: the
             trunk's six keypoints hardly fix the yaw (a 30° turn shortens the shoulders and
-            hips by 13 %, as a smaller β does), and the global stage turned bodies that faced
-            the camera by 27–34° (items 004, 007, 009), which the body stage then kept; the
+            hips by 13 %, as a smaller β does): without it the fitted pelvis of people facing the
+            camera was turned by up to 28° either way (``benchmarks/body_error.py
+            out/eval_s15_hinge --variant ours_no_init``), a turn the global stage made (a
+            one-off trace of items 004, 007, 009 logged 27–34° after it) and the body stage kept; the
             body stage (silhouette, all keypoints) is free to turn the body. Session 15,
             ``dig eval-synthetic --n 20 --variants ours_no_init``, 0 against 3: people facing
             the camera (as the draped data are), pelvis yaw error 17.3° → 1.7°, centred MVE

@@ -90,6 +90,10 @@ def test_eval_synthetic_items_fits_only_the_named_items(one_item_data, tiny_weig
     with pytest.raises(ValueError, match="outside the 2 items"):
         run_eval(2, str(tmp_path / "new"), str(one_item_data), iters=2, seed=0, resolution=48, only=(2,))
     assert not (tmp_path / "new").exists()  # nothing left behind
+    for bad in (-5.0, float("nan"), 200.0):
+        with pytest.raises(ValueError, match="--max-yaw"):
+            run_eval(2, str(tmp_path / "new"), str(one_item_data), iters=2, seed=0, resolution=48, max_yaw=bad)
+        assert not (tmp_path / "new").exists()
     assert _item_numbers("3, 8") == (3, 8) and _item_numbers(None) is None
     with pytest.raises(ValueError, match="item numbers"):
         _item_numbers("eight")
