@@ -1,7 +1,7 @@
 """Figures of the pose prior's model card: retargeting error, held-out reconstruction,
 energy vs random poses, and the keypoint-fit comparison. Printed, never asserted.
 
-    python benchmarks/pose_prior.py [--poses DIR] [--name cmu_mb]
+    python benchmarks/pose_prior.py [--poses DIR] [--name cmu_mb | --path WEIGHTS] [--skip-retargeting]
 """
 from __future__ import annotations
 
@@ -55,12 +55,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--poses", type=Path, default=default_poses_dir())
     ap.add_argument("--name", default="cmu_mb")
+    ap.add_argument("--path", type=Path, help="a .safetensors from `dig train pose-prior --out` (overrides --name)")
+    ap.add_argument("--skip-retargeting", action="store_true", help="only the prior's figures")
     args = ap.parse_args()
     torch.set_num_threads(1)
     body = load_body_model("anny")
-    out = retargeting_figures(args.poses, body.double())
+    out = {} if args.skip_retargeting else retargeting_figures(args.poses, body.double())
     body = body.float()
-    prior = load_pose_prior(args.name)
+    prior = load_pose_prior(args.name, path=args.path)
     _, held = split_corpus(load_bvh_corpus(args.poses, body))
     x = held.poses.clone()
     x[:, 0] = 0.0

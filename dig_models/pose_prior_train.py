@@ -4,7 +4,11 @@ Data: a directory of CMU MotionBuilder-friendly BVH files (retargeted onto Anny 
 by :mod:`data.poses`) or of AMASS ``.npz`` sequences (SMPL, with ``--body smpl:PATH``).
 Subjects whose number is a multiple of 7 are held out (:func:`data.poses.split_corpus`);
 the training set is doubled by left/right mirroring, and each batch's *inputs* get a few
-degrees of rotation noise (a denoising VAE generalises better from a small corpus).
+degrees of rotation noise (a denoising VAE generalises better from a small corpus). With
+``limb_mix`` > 0 each limb (both legs, both arms, the neck and head) of each training pose
+is, with that probability, replaced by the same limb of another pose of the batch (its
+rotations relative to its parent): 660 frames show few of the combinations of arm, leg and
+head poses that people take.
 
 Loss per batch (VPoser's terms): rotation-matrix MSE + geodesic angle + joint-position
 error of the decoded pose through the body's kinematics + KL(q(z|θ) ‖ N(0, I)).
@@ -38,6 +42,8 @@ class PosePriorTrainConfig:
         weight_decay: AdamW weight decay. (Default: 1e-4)
         w_rotmat, w_geodesic, w_joints, w_kl: loss weights (joints in metres).
         input_noise_deg: std of the rotation noise added to the encoder's inputs. (Default: 3)
+        limb_mix: probability, per limb and training pose, of taking that limb from another
+            pose of the batch (:func:`mix_limbs`). (Default: 0)
         seed: RNG seed. (Default: 0)
         checkpoint_every: epochs between checkpoints. (Default: 25)
     """
@@ -51,6 +57,7 @@ class PosePriorTrainConfig:
     w_joints: float = 10.0
     w_kl: float = 5e-3
     input_noise_deg: float = 3.0
+    limb_mix: float = 0.0
     seed: int = 0
     checkpoint_every: int = 25
 
@@ -85,6 +92,41 @@ def prepare(corpus):
     x = train.poses.clone()
     x[:, 0] = 0.0  # the prior models the body without the root
     return torch.cat([x, mirror_pose(x, corpus.joint_names)]), held
+
+
+# the first joint of each limb: its subtree is what :func:`mix_limbs` exchanges
+LIMB_ROOTS = ("LHipJoint", "RHipJoint", "LeftShoulder", "RightShoulder", "Neck",  # Anny cmu_mb
+              "left_hip", "right_hip", "left_collar", "right_collar", "neck")  # SMPL
+
+
+def limb_groups(joint_names, parents) -> list[list[int]]:
+    """Joint indices of each limb's subtree (:data:`LIMB_ROOTS` present in ``joint_names``)."""
+    names = list(joint_names)
+    groups = []
+    for root in (n for n in LIMB_ROOTS if n in names):
+        sub, grew = {names.index(root)}, True
+        while grew:
+            new = {j for j, p in enumerate(parents) if p in sub} - sub
+            sub |= new
+            grew = bool(new)
+        groups.append(sorted(sub))
+    return groups
+
+
+def mix_limbs(rot: torch.Tensor, groups: list[list[int]], p: float, gen: torch.Generator) -> torch.Tensor:
+    """(B, J, 3, 3) local rotations with each group of each pose replaced, with probability
+    ``p``, by that group of a random pose of the batch."""
+    import torch
+
+    out = rot.clone()
+    b = len(rot)
+    for g in groups:
+        rows = (torch.rand(b, generator=gen) < p).nonzero()[:, 0]
+        if len(rows):
+            donors = torch.randint(0, b, (len(rows),), generator=gen)
+            idx = torch.as_tensor(g)
+            out[rows[:, None], idx] = rot[donors[:, None], idx]
+    return out
 
 
 # ---------------------------------------------------------------------- losses
@@ -178,7 +220,7 @@ def _atomic_save(obj, path: Path) -> None:
 
 def train_pose_prior(train_poses: torch.Tensor, prior, kin, cfg: PosePriorTrainConfig,
                      checkpoint: Path | None = None, resume: bool = False, progress: bool = True,
-                     stop_after: int | None = None) -> dict:
+                     stop_after: int | None = None, groups: list[list[int]] | None = None) -> dict:
     """Train ``prior`` in place on (N, J, 3) poses.
 
     Args:
@@ -186,6 +228,8 @@ def train_pose_prior(train_poses: torch.Tensor, prior, kin, cfg: PosePriorTrainC
         checkpoint: checkpoint path, written every ``cfg.checkpoint_every`` epochs.
         resume: continue from ``checkpoint`` if it exists (same settings required).
         stop_after: stop after this many epochs in this call (as an interruption would).
+        groups: the limbs ``cfg.limb_mix`` exchanges (:func:`limb_groups`); default: those of
+            ``prior.config.joint_names`` and ``kin``'s parents.
 
     Returns:
         {'epochs', 'seconds', 'final_loss'}.
@@ -215,6 +259,8 @@ def train_pose_prior(train_poses: torch.Tensor, prior, kin, cfg: PosePriorTrainC
         torch.set_rng_state(ck["torch_rng"])
         start, seconds = ck["epoch"], ck["seconds"]
         logger.info("resumed from %s at epoch %d", checkpoint, start)
+    if cfg.limb_mix > 0 and groups is None:
+        groups = limb_groups(prior.config.joint_names, kin[2])
     n = len(rot_all)
     last = float("nan")
     bar = tqdm(range(start, cfg.epochs), desc="pose prior", unit="epoch", disable=not progress,
@@ -228,7 +274,8 @@ def train_pose_prior(train_poses: torch.Tensor, prior, kin, cfg: PosePriorTrainC
         total = 0.0
         for i in range(0, n, cfg.batch_size):
             idx = perm[i:i + cfg.batch_size]
-            loss = vae_losses(prior, rot_all[idx], kin, cfg, gen)
+            batch = rot_all[idx] if cfg.limb_mix <= 0 else mix_limbs(rot_all[idx], groups, cfg.limb_mix, gen)
+            loss = vae_losses(prior, batch, kin, cfg, gen)
             opt.zero_grad(set_to_none=True)
             if not torch.isfinite(loss["total"]):
                 raise RuntimeError(f"pose prior training diverged at epoch {epoch} (loss {float(loss['total'])})")
@@ -299,9 +346,13 @@ def _cmd(args) -> int:
         out = WEIGHTS_DIR / ("cmu_mb.safetensors" if args.body.startswith("anny") else "smpl.safetensors")
     if args.epochs is not None and args.epochs < 1:
         raise ValueError(f"--epochs must be >= 1, got {args.epochs}")
-    cfg = PosePriorTrainConfig(**{k: v for k, v in (("epochs", args.epochs), ("seed", args.seed)) if v is not None})
+    if args.limb_mix is not None and not 0.0 <= args.limb_mix <= 1.0:  # NaN fails too
+        raise ValueError(f"--limb-mix must be a probability from 0 to 1, got {args.limb_mix}")
+    cfg = PosePriorTrainConfig(**{k: v for k, v in (("epochs", args.epochs), ("seed", args.seed),
+                                                    ("limb_mix", args.limb_mix)) if v is not None})
     # the command as given (its non-default options), for the record stored with the weights
-    flags = [(f"--{k}", getattr(args, k)) for k in ("poses", "body", "out", "epochs", "seed", "hidden")]
+    flags = [(f"--{k.replace('_', '-')}", getattr(args, k))
+             for k in ("poses", "body", "out", "epochs", "seed", "hidden", "limb_mix")]
     defaults = {"--body": "anny", "--hidden": 256}
     command = " ".join(["dig train pose-prior"] + [f"{k} {v}" for k, v in flags
                                                   if v is not None and defaults.get(k) != v])
@@ -320,5 +371,8 @@ def register_train(tsub) -> None:
     p.add_argument("--epochs", type=int, default=None, help=f"epochs (default: {PosePriorTrainConfig.epochs})")
     p.add_argument("--seed", type=int, default=None, help="RNG seed (default: 0)")
     p.add_argument("--hidden", type=int, default=256, help="MLP width (default: 256)")
+    p.add_argument("--limb-mix", type=float, default=None,
+                   help=f"probability per limb and pose of taking that limb from another pose "
+                        f"(default: {PosePriorTrainConfig.limb_mix})")
     p.add_argument("--resume", action="store_true", help="continue from OUT.ckpt if it exists")
     p.set_defaults(func=_cmd)

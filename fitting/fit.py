@@ -317,6 +317,9 @@ class FitConfig:
             98.2 → 90.1 mm (13 of 20 items better), mean IoU 0.898 → 0.900; people turned by up
             to ±36° (``--max-yaw 45``), yaw error 24.1° → 15.7°, centred MVE 110.2 → 93.2 mm
             (12 of 20 better), mean IoU 0.877 → 0.887. 0: off. (Default: 3)
+        pose_prior: the pose prior of the Anny body: a shipped name
+            (``dig_models/weights/pose_prior/<name>.safetensors``) or the path of a
+            ``.safetensors`` from ``dig train pose-prior --out``. (Default: ``'cmu_mb'``)
     """
 
     iters: int = 150
@@ -368,6 +371,7 @@ class FitConfig:
     limb_flip_at: float = 0.3
     lift_limbs: bool = True
     w_facing: float = 3.0
+    pose_prior: str = "cmu_mb"
 
     def __post_init__(self):
         if self.global_keypoints not in ("auto", "torso", "all"):

@@ -86,7 +86,9 @@ def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", d
         from dig_models.pose_prior import load_pose_prior
         from dig_models.shape_prior import ShapePrior
 
-        pose_prior, shape_prior = load_pose_prior("cmu_mb"), ShapePrior()
+        spec = config.pose_prior
+        pose_prior = load_pose_prior(path=spec) if spec.endswith(".safetensors") else load_pose_prior(spec)
+        shape_prior = ShapePrior()
     full_cam = inputs.camera or default_camera(w, h)
     small = resize_labels(inputs.labels, config.resolution)
     sh, sw = small.shape

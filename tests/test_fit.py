@@ -127,6 +127,31 @@ def test_tiny_end_to_end_fit_writes_everything(tmp_path, anny_body, tiny_weights
     assert ip and all(np.isfinite(ip)) and min(ip) >= 0.0
 
 
+def test_pose_prior_from_a_file(tmp_path, anny_body, tiny_weights):
+    """FitConfig.pose_prior takes a trained prior's path; a missing one fails before any output."""
+    import shutil
+
+    from dig_models.pose_prior import WEIGHTS_DIR
+    from fitting.fit import config_overrides
+    from fitting.fit_command import read_inputs, run_fit
+
+    pose, transl = upright()
+    lab = (body_render(anny_body, pose, transl)[..., 0].numpy() > 0.5).astype(np.uint8)
+    Image.fromarray(lab).save(tmp_path / "seg.png")
+    (tmp_path / "camera.json").write_text(json.dumps(CAM.to_dict()))
+    inputs = read_inputs(str(tmp_path / "seg.png"), "simple", camera=str(tmp_path / "camera.json"))
+    missing = tmp_path / "no_prior.safetensors"
+    cfg = FitConfig(iters=3, resolution=64, mc_resolution=33, **config_overrides([f"pose_prior={missing}"]))
+    with pytest.raises(FileNotFoundError, match="no_prior.safetensors: pose prior weights not found"):
+        run_fit(inputs, str(tmp_path / "out"), cfg, weights=str(tiny_weights), show_progress=False)
+    assert not (tmp_path / "out").exists()
+    mine = tmp_path / "mine.safetensors"
+    shutil.copy(WEIGHTS_DIR / "cmu_mb.safetensors", mine)
+    run_fit(inputs, str(tmp_path / "out"), replace(cfg, pose_prior=str(mine)), weights=str(tiny_weights),
+            show_progress=False)
+    assert json.loads((tmp_path / "out" / "report.json").read_text())["config"]["pose_prior"] == str(mine)
+
+
 def test_body_stages_ignore_garment_pixels(anny_body, tiny_weights):
     """Before the garments are fitted, the silhouette term does not care whether the body
     covers the target's garment pixels (body_free_under_garments), and does otherwise."""

@@ -220,6 +220,43 @@ def test_training_runs_and_resumes(tmp_path):
         torch.testing.assert_close(va, vb, msg=k)
 
 
+def test_limb_groups_of_the_anny_rig(body):
+    """Five limbs (legs, arms, neck and head), disjoint, each a whole subtree; root and spine in none."""
+    from dig_models.pose_prior_train import limb_groups
+
+    names = body.joint_names
+    groups = limb_groups(names, body.parents)
+    assert [names[g[0]] for g in groups] == ["LHipJoint", "RHipJoint", "LeftShoulder", "RightShoulder", "Neck"]
+    flat = [j for g in groups for j in g]
+    assert len(flat) == len(set(flat))
+    for g in groups:  # closed under children
+        assert all(j in g for j, p in enumerate(body.parents) if p in g)
+    outside = {names[j] for j in range(len(names))} - {names[j] for j in flat}
+    assert outside == {"Hips", "LowerBack", "Spine", "Spine1"}
+    assert names.index("LeftHandFinger1") in groups[2] and names.index("Head") in groups[4]
+
+
+def test_mix_limbs_takes_whole_limbs_from_the_batch(body):
+    from dig_models.body.lbs import pose_to_rotmat
+    from dig_models.pose_prior_train import limb_groups, mix_limbs
+
+    groups = limb_groups(body.joint_names, body.parents)
+    rot = pose_to_rotmat(torch.randn(16, body.num_joints, 3, generator=torch.Generator().manual_seed(0)))
+    gen = torch.Generator().manual_seed(1)
+    assert torch.equal(mix_limbs(rot, groups, 0.0, gen), rot)
+    out = mix_limbs(rot, groups, 1.0, gen)
+    in_groups = [j for g in groups for j in g]
+    rest = [j for j in range(body.num_joints) if j not in in_groups]
+    assert torch.equal(out[:, rest], rot[:, rest])
+    changed = 0
+    for g in groups:
+        for i in range(len(rot)):  # each limb is one pose's limb, whole
+            donors = [k for k in range(len(rot)) if torch.equal(out[i, g], rot[k, g])]
+            assert len(donors) == 1
+            changed += donors[0] != i
+    assert changed > 0.8 * len(groups) * len(rot)  # donors are random: few are the pose itself
+
+
 def test_save_load_round_trip(tmp_path):
     from dig_models.pose_prior import PosePrior, PosePriorConfig, load_pose_prior, pose_prior_info, save_pose_prior
 
@@ -240,6 +277,9 @@ def test_cli_rejects_bad_inputs(tmp_path, capsys):
     assert "pose directory not found" in capsys.readouterr().err
     assert main(["train", "pose-prior", "--poses", str(tmp_path), "--epochs", "0"]) == 1
     assert "--epochs must be >= 1" in capsys.readouterr().err
+    for bad in ("1.5", "nan"):
+        assert main(["train", "pose-prior", "--poses", str(tmp_path), "--limb-mix", bad]) == 1
+        assert "--limb-mix must be a probability" in capsys.readouterr().err
     assert not (tmp_path / "o.safetensors").exists()
 
 
