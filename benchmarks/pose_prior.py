@@ -63,10 +63,20 @@ def main() -> None:
     out = {} if args.skip_retargeting else retargeting_figures(args.poses, body.double())
     body = body.float()
     prior = load_pose_prior(args.name, path=args.path)
-    _, held = split_corpus(load_bvh_corpus(args.poses, body))
+    train, held = split_corpus(load_bvh_corpus(args.poses, body))
     x = held.poses.clone()
     x[:, 0] = 0.0
     out.update(evaluate(prior, x))
+    from dig_models.pose_prior import geodesic_degrees
+
+    # the 20 joints that carry the pose (hands, fingers, thumbs and toes are noisy or constant in CMU)
+    main_joints = [i for i, n in enumerate(body.joint_names[1:], 1)
+                   if not any(k in n for k in ("Hand", "Finger", "Thumb", "Toe"))]
+    with torch.no_grad():
+        out["recon_deg_mean_main_joints"] = float(geodesic_degrees(prior.reconstruct(x), x)[:, main_joints].mean())
+        xt = train.poses.clone()
+        xt[:, 0] = 0.0
+        out["recon_deg_mean_training"] = float(geodesic_degrees(prior.reconstruct(xt), xt)[:, 1:].mean())
     _, cj = canonical_frames(body)
     kin = (cj.float(), body.canonical_rotations, body.parents, body.joint_names)
     gt = x[::5]

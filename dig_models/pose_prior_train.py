@@ -36,19 +36,22 @@ class PosePriorTrainConfig:
     """Training hyper-parameters.
 
     Attributes:
-        epochs: passes over the (mirrored) training set. (Default: 400)
+        epochs: passes over the (mirrored) training set. (Default: 800)
         batch_size: (Default: 64)
         lr: Adam learning rate, cosine-decayed to 5 % over the run. (Default: 1e-3)
         weight_decay: AdamW weight decay. (Default: 1e-4)
         w_rotmat, w_geodesic, w_joints, w_kl: loss weights (joints in metres).
         input_noise_deg: std of the rotation noise added to the encoder's inputs. (Default: 3)
         limb_mix: probability, per limb and training pose, of taking that limb from another
-            pose of the batch (:func:`mix_limbs`). (Default: 0)
+            pose of the batch (:func:`mix_limbs`). 0.5 with 800 epochs against none with 400
+            (the earlier default) on the held-out subjects: reconstruction 12.5° → 10.9°,
+            keypoint-fit joint error 98 → 90 mm; 800 epochs without it: 12.6° and 108 mm
+            (dig_models/weights/pose_prior/MODEL_CARD.md). (Default: 0.5)
         seed: RNG seed. (Default: 0)
         checkpoint_every: epochs between checkpoints. (Default: 25)
     """
 
-    epochs: int = 400
+    epochs: int = 800
     batch_size: int = 64
     lr: float = 1e-3
     weight_decay: float = 1e-4
@@ -57,7 +60,7 @@ class PosePriorTrainConfig:
     w_joints: float = 10.0
     w_kl: float = 5e-3
     input_noise_deg: float = 3.0
-    limb_mix: float = 0.0
+    limb_mix: float = 0.5
     seed: int = 0
     checkpoint_every: int = 25
 
@@ -309,6 +312,7 @@ def run_training(poses_dir: Path, body_spec: str, out: Path, cfg: PosePriorTrain
 
 
 def _run_training(poses_dir, body_spec, out, cfg, hidden, resume, progress, command) -> dict:
+    import torch
     from dig_models.body import load_body_model
     from dig_models.pose_prior import PosePrior, PosePriorConfig, save_pose_prior
     from data.poses import canonical_frames
@@ -318,6 +322,7 @@ def _run_training(poses_dir, body_spec, out, cfg, hidden, resume, progress, comm
     train, held = prepare(corpus)
     _, cj = canonical_frames(body)
     kin = (cj.float(), body.canonical_rotations.float(), list(body.parents))
+    torch.manual_seed(cfg.seed)  # the initial weights too: torch's own start seed differs per process
     prior = PosePrior(PosePriorConfig(tuple(body.joint_names), hidden=hidden, body=body_spec))
     prior.set_input_statistics(train)
     out.parent.mkdir(parents=True, exist_ok=True)
