@@ -138,7 +138,7 @@ class PosePrior(nn.Module):
         E(θ) = ‖μ‖² + w Σ_j ‖R_j(θ) − R_j(decode(μ))‖²_F with μ = μ_enc(θ), w =
         ``config.energy_recon_weight``: a negative-ELBO-like score. ‖μ‖² alone is blind
         to poses the encoder was never shown (the shipped CMU prior gives random poses
-        with joint angles up to 45° a *lower* ‖μ‖² than held-out mocap in 88 % of pairs); the decoder
+        with joint angles up to 45° a *lower* ‖μ‖² than held-out mocap in 88 % of pairs, the prior trained without limb mixing; 62 % with it); the decoder
         only produces plausible poses, so a pose it cannot reproduce costs more.
         """
         mu, _ = self.encode(pose)
@@ -193,6 +193,12 @@ def save_pose_prior(prior: PosePrior, path: str | Path, extra: dict | None = Non
     tmp = path.with_name(path.name + ".tmp")
     save_file(tensors, str(tmp), metadata=meta)
     os.replace(tmp, path)
+
+
+def prior_file(spec: str) -> Path:
+    """The weights file ``spec`` names: a ``.safetensors`` path as is, else a shipped name
+    (``FitConfig.pose_prior``)."""
+    return Path(spec) if spec.endswith(".safetensors") else WEIGHTS_DIR / f"{spec}.safetensors"
 
 
 def load_pose_prior(name: str = "cmu_mb", path: str | Path | None = None,

@@ -130,6 +130,7 @@ each item's results are written atomically, and a rerun fits only the variants a
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -266,8 +267,14 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
     settings = out_dir / "settings.json"
     from dig_models.garment_model import weights_fingerprint
 
+    from dig_models.pose_prior import prior_file
+
+    prior = prior_file(cfg.pose_prior)
+    if not prior.is_file():  # before the folder is made
+        raise FileNotFoundError(f"{prior}: pose prior weights not found")
     # the weights too: resuming a folder after the shipped weights changed would mix two models
     wanted = {"latent_search": latent_search, "surface_tracking": surface_tracking, "weights": weights_fingerprint(),
+              "pose_prior": hashlib.sha256(prior.read_bytes()).hexdigest()[:12],
               "overrides": json.loads(json.dumps(overrides)),  # as settings.json reads back (tuples → lists)
               "max_yaw": float(max_yaw)}
     if settings.is_file():  # resumed: the items already fitted must have been fitted the same way

@@ -83,12 +83,10 @@ def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", d
     body = load_body_model(body_spec)
     pose_prior = shape_prior = None
     if body.name == "anny":
-        from dig_models.pose_prior import load_pose_prior
+        from dig_models.pose_prior import load_pose_prior, prior_file
         from dig_models.shape_prior import ShapePrior
 
-        spec = config.pose_prior
-        pose_prior = load_pose_prior(path=spec) if spec.endswith(".safetensors") else load_pose_prior(spec)
-        shape_prior = ShapePrior()
+        pose_prior, shape_prior = load_pose_prior(path=prior_file(config.pose_prior)), ShapePrior()
     full_cam = inputs.camera or default_camera(w, h)
     small = resize_labels(inputs.labels, config.resolution)
     sh, sw = small.shape

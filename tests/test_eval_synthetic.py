@@ -64,8 +64,16 @@ def test_eval_synthetic_fits_and_fills_in_missing_variants(one_item_data, tiny_w
         run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48, surface_tracking=False)
     with pytest.raises(ValueError, match="max_yaw=0.0"):  # nor with turned people
         run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48, max_yaw=30.0)
-    # nor with other weights: the folder records their fingerprint
+    # nor with other weights: the folder records their fingerprint, the pose prior's too
     import shutil
+
+    from dig_models.pose_prior import WEIGHTS_DIR
+
+    prior = tmp_path / "prior.safetensors"
+    prior.write_bytes((WEIGHTS_DIR / "cmu_mb.safetensors").read_bytes() + b" ")
+    with pytest.raises(ValueError, match="pose_prior="):
+        run_eval(1, str(out), str(one_item_data), iters=4, seed=0, resolution=48, variants=("ours_gt_body",),
+                 overrides={"pose_prior": str(prior)})
 
     other = tmp_path / "other_weights"
     shutil.copytree(tiny_weights, other)
@@ -94,6 +102,10 @@ def test_eval_synthetic_items_fits_only_the_named_items(one_item_data, tiny_weig
         with pytest.raises(ValueError, match="--max-yaw"):
             run_eval(2, str(tmp_path / "new"), str(one_item_data), iters=2, seed=0, resolution=48, max_yaw=bad)
         assert not (tmp_path / "new").exists()
+    with pytest.raises(FileNotFoundError, match="nope.safetensors: pose prior weights not found"):
+        run_eval(2, str(tmp_path / "new"), str(one_item_data), iters=2, seed=0, resolution=48,
+                 overrides={"pose_prior": str(tmp_path / "nope.safetensors")})
+    assert not (tmp_path / "new").exists()
     assert _item_numbers("3, 8") == (3, 8) and _item_numbers(None) is None
     with pytest.raises(ValueError, match="item numbers"):
         _item_numbers("eight")
