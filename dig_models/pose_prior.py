@@ -137,9 +137,10 @@ class PosePrior(nn.Module):
 
         E(θ) = ‖μ‖² + w Σ_j ‖R_j(θ) − R_j(decode(μ))‖²_F with μ = μ_enc(θ), w =
         ``config.energy_recon_weight``: a negative-ELBO-like score. ‖μ‖² alone is blind
-        to poses the encoder was never shown (the shipped CMU prior gives random poses
-        with joint angles up to 45° a *lower* ‖μ‖² than held-out mocap in 88 % of pairs, the prior trained without limb mixing; 62 % with it); the decoder
-        only produces plausible poses, so a pose it cannot reproduce costs more.
+        to poses the encoder was never shown (random poses with joint angles up to 45°
+        get a *lower* ‖μ‖² than held-out mocap in 62 % of pairs with the shipped CMU prior,
+        88 % with the one trained without limb mixing); the decoder only produces plausible
+        poses, so a pose it cannot reproduce costs more.
         """
         mu, _ = self.encode(pose)
         rot = self._body_rotmats(pose)
