@@ -123,6 +123,32 @@ helps on turned people too. ``ours`` (perturbed start, out/eval_s15_ours): centr
 51.2 mm, mean IoU 0.915 / 0.900, centred CD 13.02 / 21.66, IR 0.30 / 0.49 % — session 14's within
 noise (no flip kept, and the lifting and the facing term only run without an initial pose).
 
+Session 16: the pose prior retrained with limb mixing (``dig train pose-prior``, now ``--limb-mix
+0.5 --epochs 800``; dig_models/weights/pose_prior/MODEL_CARD.md), the same 20 items, everything
+else unchanged (out/eval_s16_noinit, out/eval_s16_ours against out/eval_s15_facing and
+out/eval_s15_ours; ``benchmarks/compare_eval.py``):
+
+| fit | centred MVE mean / median (mm) | mean IoU (upper, lower) | centred CD mean / median | IR (%) |
+|---|---|---|---|---|
+| ours_no_init, session 15 prior | 90.1 / 82.1 | 0.906, 0.894 | 43.6 / 23.6 | 0.17, 0.70 |
+| ours_no_init, limb-mixed prior | 82.8 / 69.9 | 0.904, 0.897 | 31.7 / 19.2 | 0.10, 0.56 |
+| ours, session 15 prior | 50.4 / 50.6 | 0.915, 0.900 | 17.3 / 10.9 | 0.30, 0.49 |
+| ours, limb-mixed prior | 48.8 / 44.8 | 0.916, 0.905 | 14.6 / 9.5 | 0.36, 0.50 |
+
+Better on 12 of 20 items by centred MVE in both fits, and by mean IoU on 14 (no init) and 15 of
+20 (ours). Why: a fitted pose's prior energy was far below the true poses' (the prior pulled
+towards its 660 training frames); mixing whole limbs across the training poses cut the held-out
+reconstruction from 12.5° to 10.5° and the keypoint-fit joint error from 99 to 80 mm. An
+unseeded first training of the same settings (out/eval_s16_mix05e800, ours_no_init) gave 83.7 /
+73.1 mm and mean IoU 0.901: the gain is not one lucky run. The prior's weight stays 0.02
+(``--set w_pose_prior=``, ours_no_init, out/eval_s16_wp01, out/eval_s16_wp04): 0.01 gave 91.1 /
+82.6 mm (6 of 20 items better than 0.02), 0.04 81.3 / 74.7 mm (8 of 20 better) and mean IoU 0.899
+against 0.901. People turned about the vertical
+still end with the pelvis facing the camera: on item 000 of ``--max-yaw 45`` (turned 33°), the
+fitted pelvis re-turned towards the truth with the spine and hips untwisted and re-optimised for
+40 body-stage iterations reached the same loss as the unturned fit (0.2207 against 0.2203) and a
+worse MVE (65.3 against 61.1 mm): the loss hardly sees the pelvis' own turn.
+
 Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks
 (so removing a variant's entry from an item's ``results.json`` redoes just that fit, and
