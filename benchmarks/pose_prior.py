@@ -2,6 +2,7 @@
 energy vs random poses, and the keypoint-fit comparison. Printed, never asserted.
 
     python benchmarks/pose_prior.py [--poses DIR] [--name cmu_mb | --path WEIGHTS] [--skip-retargeting]
+                                    [--energy-weights 3,10,30]
 """
 from __future__ import annotations
 
@@ -57,6 +58,8 @@ def main() -> None:
     ap.add_argument("--name", default="cmu_mb")
     ap.add_argument("--path", type=Path, help="a .safetensors from `dig train pose-prior --out` (overrides --name)")
     ap.add_argument("--skip-retargeting", action="store_true", help="only the prior's figures")
+    ap.add_argument("--energy-weights", default="10",
+                    help="comma-separated weights of the energy in the keypoint fit (default: 10)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     body = load_body_model("anny")
@@ -80,11 +83,14 @@ def main() -> None:
     _, cj = canonical_frames(body)
     kin = (cj.float(), body.canonical_rotations, body.parents, body.joint_names)
     gt = x[::5]
-    for mode in ("none", "energy", "latent"):
+    weights = [float(w) for w in args.energy_weights.split(",") if w.strip()]
+    runs = [("none", None)] + [("energy", w) for w in weights] + [("latent", None)]
+    for mode, w in runs:
         t = time.perf_counter()
-        e3, e2 = keypoint_fit(prior, kin, gt, mode)
-        out[f"keypoint_fit_{mode}"] = {"joint_error_mm": round(e3, 1), "residual_px": round(e2, 2),
-                                       "seconds": round(time.perf_counter() - t, 1), "poses": len(gt)}
+        e3, e2 = keypoint_fit(prior, kin, gt, mode, **({} if w is None else {"weight": w}))
+        key = f"keypoint_fit_{mode}" + (f"_w{w:g}" if w is not None and weights != [10.0] else "")
+        out[key] = {"joint_error_mm": round(e3, 1), "residual_px": round(e2, 2),
+                    "seconds": round(time.perf_counter() - t, 1), "poses": len(gt)}
     print(json.dumps(out, indent=1))
 
 

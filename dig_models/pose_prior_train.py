@@ -43,10 +43,10 @@ class PosePriorTrainConfig:
         w_rotmat, w_geodesic, w_joints, w_kl: loss weights (joints in metres).
         input_noise_deg: std of the rotation noise added to the encoder's inputs. (Default: 3)
         limb_mix: probability, per limb and training pose, of taking that limb from another
-            pose of the batch (:func:`mix_limbs`). 0.5 with 800 epochs against none with 400
-            (the earlier default) on the held-out subjects: reconstruction 12.5° → 10.9°,
-            keypoint-fit joint error 98 → 90 mm; 800 epochs without it: 12.6° and 108 mm
-            (dig_models/weights/pose_prior/MODEL_CARD.md). (Default: 0.5)
+            pose of the batch (:func:`mix_limbs`). 0.5 with 800 epochs (the shipped weights)
+            against none with 400 (the earlier default), held-out subjects: reconstruction
+            12.5° → 10.5°, keypoint-fit joint error 99 → 80 mm; 800 epochs without mixing
+            was worse than 400 (dig_models/weights/pose_prior/MODEL_CARD.md). (Default: 0.5)
         seed: RNG seed. (Default: 0)
         checkpoint_every: epochs between checkpoints. (Default: 25)
     """

@@ -143,11 +143,13 @@ unseeded first training of the same settings (out/eval_s16_mix05e800, ours_no_in
 73.1 mm and mean IoU 0.901: the gain is not one lucky run. The prior's weight stays 0.02
 (``--set w_pose_prior=``, ours_no_init, out/eval_s16_wp01, out/eval_s16_wp04): 0.01 gave 91.1 /
 82.6 mm (6 of 20 items better than 0.02), 0.04 81.3 / 74.7 mm (8 of 20 better) and mean IoU 0.899
-against 0.901. People turned about the vertical
-still end with the pelvis facing the camera: on item 000 of ``--max-yaw 45`` (turned 33°), the
-fitted pelvis re-turned towards the truth with the spine and hips untwisted and re-optimised for
-40 body-stage iterations reached the same loss as the unturned fit (0.2207 against 0.2203) and a
-worse MVE (65.3 against 61.1 mm): the loss hardly sees the pelvis' own turn.
+against 0.901. Turned people (``--max-yaw 45``, out/eval_s16_yaw45 against
+out/eval_s15_yaw45_facing): centred MVE 93.2 / 80.5 → 85.6 / 76.0 mm (16 of 20 items better),
+mean IoU 0.887 → 0.893; their pelvis still ends near facing the camera (yaw error 15.7° → 14.6°).
+On item 000 of that set (turned 33°) the fitted pelvis re-turned towards the truth, with the
+spine and hips untwisted, and re-optimised for 40 body-stage iterations reached the same loss as
+the unturned fit (0.2207 against 0.2203) and a worse MVE (65.3 against 61.1 mm): the loss hardly
+sees the pelvis' own turn.
 
 Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks
