@@ -146,7 +146,7 @@ unseeded first training of the same settings (out/eval_s16_mix05e800, ours_no_in
 against 0.901. Turned people (``--max-yaw 45``, out/eval_s16_yaw45 against
 out/eval_s15_yaw45_facing): centred MVE 93.2 / 80.5 → 85.6 / 76.0 mm (16 of 20 items better),
 mean IoU 0.887 → 0.893; their pelvis still ends near facing the camera (yaw error 15.7° → 14.6°).
-On item 000 of that set (turned 33°) the fitted pelvis re-turned towards the truth, with the
+In a one-off trace of item 000 of that set (turned 33°) the fitted pelvis re-turned towards the truth, with the
 spine and hips untwisted, and re-optimised for 40 body-stage iterations reached the same loss as
 the unturned fit (0.2207 against 0.2203) and a worse MVE (65.3 against 61.1 mm): the loss hardly
 sees the pelvis' own turn.
