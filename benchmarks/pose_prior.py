@@ -46,6 +46,16 @@ def retargeting_figures(poses_dir: Path, body) -> dict:
             "num_frames": int(len(e))}
 
 
+def _weights(text: str) -> list[float]:
+    try:
+        w = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        w = []
+    if not w or not all(v > 0 for v in w):  # NaN fails too
+        raise argparse.ArgumentTypeError(f"expected positive numbers separated by commas, got {text!r}")
+    return w
+
+
 def main() -> None:
     from data.poses import canonical_frames, default_poses_dir, load_bvh_corpus, split_corpus
     from dig_models.body import load_body_model
@@ -58,7 +68,7 @@ def main() -> None:
     ap.add_argument("--name", default="cmu_mb")
     ap.add_argument("--path", type=Path, help="a .safetensors from `dig train pose-prior --out` (overrides --name)")
     ap.add_argument("--skip-retargeting", action="store_true", help="only the prior's figures")
-    ap.add_argument("--energy-weights", default="10",
+    ap.add_argument("--energy-weights", default=[10.0], type=_weights,
                     help="comma-separated weights of the energy in the keypoint fit (default: 10)")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -83,7 +93,7 @@ def main() -> None:
     _, cj = canonical_frames(body)
     kin = (cj.float(), body.canonical_rotations, body.parents, body.joint_names)
     gt = x[::5]
-    weights = [float(w) for w in args.energy_weights.split(",") if w.strip()]
+    weights = args.energy_weights
     runs = [("none", None)] + [("energy", w) for w in weights] + [("latent", None)]
     for mode, w in runs:
         t = time.perf_counter()

@@ -361,3 +361,9 @@ def test_cli_trains_smpl_prior_from_amass_layout(tmp_path):
     assert np.isfinite(info["recon_deg_mean"])
     assert info["command"] == (f"dig train pose-prior --poses {tmp_path / 'amass'} --body smpl:{smpl} "
                                f"--out {out} --epochs 2 --hidden 32")
+    # the same command again gives the same weights (initial weights included: seeded, limbs mixed)
+    again = tmp_path / "again.safetensors"
+    assert main(["train", "pose-prior", "--poses", str(tmp_path / "amass"), "--body", f"smpl:{smpl}",
+                 "--out", str(again), "--epochs", "2", "--hidden", "32"]) == 0
+    for (k, va), vb in zip(prior.state_dict().items(), load_pose_prior(path=again).state_dict().values()):
+        torch.testing.assert_close(va, vb, rtol=0, atol=0, msg=k)
