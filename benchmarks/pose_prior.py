@@ -94,7 +94,8 @@ def main() -> None:
     kin = (cj.float(), body.canonical_rotations, body.parents, body.joint_names)
     gt = x[::5]
     weights = args.energy_weights
-    runs = [("none", None)] + [("energy", w) for w in weights] + [("latent", None)]
+    # residual: the fit's pose_space='latent' schedule (z alone, then z and δ; tests/test_pose_prior.py)
+    runs = [("none", None)] + [("energy", w) for w in weights] + [("latent", None), ("residual", None)]
     for mode, w in runs:
         t = time.perf_counter()
         e3, e2 = keypoint_fit(prior, kin, gt, mode, **({} if w is None else {"weight": w}))

@@ -147,6 +147,34 @@ class PosePrior(nn.Module):
         rec = ((self.decode_rotmat(mu)[:, 1:] - rot) ** 2).sum((-1, -2, -3))
         return (mu * mu).sum(-1) + self.config.energy_recon_weight * rec
 
+    # ------------------------------------------------ latent + residual parametrisation
+    def compose(self, z: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
+        """θ = decode(z) ∘ δ: (B, latent_dim) and (B, J-1, 3) axis-angle residuals (each body
+        joint's rotation after the decoded one, in the joint's frame) → (B, J, 3, 3), root
+        identity."""
+        dec = self.decode_rotmat(z)
+        body = dec[:, 1:] @ roma.rotvec_to_rotmat(residual)
+        return torch.cat([dec[:, :1], body], dim=1)
+
+    def split(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The (z, δ) that :meth:`compose` turns back into ``pose``'s body joints: z = μ_enc(θ)
+        and δ = decode(z)⁻¹ θ per joint (the part of θ the decoder does not reproduce)."""
+        z, _ = self.encode(pose)
+        rot = self._body_rotmats(pose)
+        delta = roma.rotmat_to_rotvec(self.decode_rotmat(z)[:, 1:].transpose(-1, -2) @ rot)
+        return z, delta
+
+    def residual_cost(self, residual: torch.Tensor) -> torch.Tensor:
+        """w Σ_j ‖R(δ_j) − I‖²_F, (B,), w = ``config.energy_recon_weight``: the reconstruction
+        term of :meth:`energy` for a pose decode(z) ∘ δ (‖D R(δ) − D‖_F = ‖R(δ) − I‖_F)."""
+        eye = torch.eye(3, dtype=residual.dtype, device=residual.device)
+        return self.config.energy_recon_weight * ((roma.rotvec_to_rotmat(residual) - eye) ** 2).sum((-1, -2, -3))
+
+    def residual_energy(self, z: torch.Tensor, residual: torch.Tensor, residual_weight: float = 1.0) -> torch.Tensor:
+        """‖z‖² + ``residual_weight`` · :meth:`residual_cost`(δ), (B,): :meth:`energy` with z free
+        instead of μ_enc(θ); at (z, δ) = :meth:`split`(θ) and weight 1 it equals ``energy(θ)``."""
+        return (z * z).sum(-1) + residual_weight * self.residual_cost(residual)
+
     def reconstruct(self, pose: torch.Tensor) -> torch.Tensor:
         """decode(μ_enc(θ)) as (B, J, 3) axis-angle with θ's own root kept."""
         mu, _ = self.encode(pose)

@@ -320,6 +320,20 @@ class FitConfig:
         pose_prior: the pose prior of the Anny body: a shipped name
             (``dig_models/weights/pose_prior/<name>.safetensors``) or the path of a
             ``.safetensors`` from ``dig train pose-prior --out``. (Default: ``'cmu_mb'``)
+        pose_space: how the ``body`` and ``garments`` stages parametrise the body joints
+            (the root is always its own axis-angle). ``angles``: θ itself, with
+            ``w_pose_prior`` · the prior's energy E(θ). ``latent``: θ = decode(z) ∘ δ
+            (:meth:`PosePrior.compose`): z starts at μ_enc(θ) of the pose the body stage starts
+            from (lifted limbs or ``--body-init``) and δ at 0, so the pose first jumps onto the
+            prior's manifold; for the first ``latent_pose_fraction`` of the ``body`` stage only
+            z moves (the pose stays a decoded one), then δ is freed; the prior term is
+            ``w_pose_latent`` ‖z‖² + ``w_pose_residual`` Σ‖R(δ_j) − I‖². Limb flips re-split the
+            flipped pose into (z, δ) exactly. Without a pose prior: ``angles``. See the module
+            doc for the measurements. (Default: latent)
+        latent_pose_fraction: share of the ``body`` stage in which δ stays 0. (Default: 0.5)
+        w_pose_latent / w_pose_residual: weights of ‖z‖² and of the residual's cost.
+            (Default: 0.006 / 0.02)
+        lr_pose_latent: Adam step size of z. (Default: 0.05)
     """
 
     iters: int = 150
@@ -372,6 +386,11 @@ class FitConfig:
     lift_limbs: bool = True
     w_facing: float = 3.0
     pose_prior: str = "cmu_mb"
+    pose_space: str = "latent"
+    latent_pose_fraction: float = 0.5
+    w_pose_latent: float = 0.006
+    w_pose_residual: float = 0.02
+    lr_pose_latent: float = 0.05
 
     def __post_init__(self):
         if self.global_keypoints not in ("auto", "torso", "all"):
@@ -382,6 +401,10 @@ class FitConfig:
             raise ValueError("garment_loss='smplicit' fits the garments on a fixed body: set optimise_body=False")
         if self.latent_prior_centre not in ("start", "mean"):
             raise ValueError(f"latent_prior_centre must be 'start' or 'mean', got {self.latent_prior_centre!r}")
+        if self.pose_space not in ("angles", "latent"):
+            raise ValueError(f"pose_space must be 'angles' or 'latent', got {self.pose_space!r}")
+        if not 0.0 <= self.latent_pose_fraction <= 1.0:
+            raise ValueError(f"latent_pose_fraction must lie in [0, 1], got {self.latent_pose_fraction}")
         if self.latent_search_skinning not in ("closest", "learned"):
             raise ValueError(f"latent_search_skinning must be 'closest' or 'learned', got {self.latent_search_skinning!r}")
 
@@ -457,6 +480,17 @@ class BodyParams:
 
     def tensors(self) -> dict[str, torch.Tensor]:
         return {"betas": self.betas, "pose": self.pose, "transl": self.transl, "log_focal": self.log_focal}
+
+
+@dataclass
+class LatentPose:
+    """The body joints as θ = decode(z) ∘ δ (``FitConfig.pose_space='latent'``), batch 1."""
+
+    z: torch.Tensor         # (1, latent_dim)
+    residual: torch.Tensor  # (1, J-1, 3) axis-angle δ
+
+    def tensors(self) -> list[torch.Tensor]:
+        return [self.z, self.residual]
 
 
 @dataclass
@@ -594,6 +628,7 @@ class Fitter:
             self._kp_conf_global = self._kp_conf * torso if trunk_only else self._kp_conf
         self._facing = config.w_facing if (init or {}).get("pose") is None else 0.0
         self._kp_sigma = config.keypoint_sigma
+        self._latent: LatentPose | None = None  # pose_space='latent', from the body stage on
 
     def _level(self, w: int, h: int, spp: int, device: str):
         """(camera, renderer, target) at w × h pixels; the full-resolution target is area-averaged."""
@@ -702,7 +737,8 @@ class Fitter:
         mean of shorts and trousers lies between them."""
         t0 = time.perf_counter()
         p = self.params
-        out = self.body(p.betas, p.pose, p.transl)
+        pose = self.current_pose()
+        out = self.body(p.betas, pose, p.transl)
         renderer, target = self.garment_level
         current = {}  # name -> (faces, posed vertices) of the codes chosen so far
         scores = {}
@@ -718,9 +754,9 @@ class Fitter:
                 t = time.perf_counter()
                 inputs = self._skinning_inputs(g, v)
                 self.timing["skinning_mlps"] += time.perf_counter() - t
-                posed = drape(self.body, inputs, p.betas, p.pose, out, v[None], g.model.skinning.pose_displacement)[0]
+                posed = drape(self.body, inputs, p.betas, pose, out, v[None], g.model.skinning.pose_displacement)[0]
             else:
-                posed = drape(self.body, closest_vertex_inputs(self.body, v), p.betas, p.pose, out, v[None])[0]
+                posed = drape(self.body, closest_vertex_inputs(self.body, v), p.betas, pose, out, v[None])[0]
             return f, posed if self._collider is None else self._collider.push(posed)
 
         if self._collider is not None:
@@ -759,6 +795,28 @@ class Fitter:
         self.latent_scores = scores
         return scores
 
+    # ------------------------------------------------------------------- pose
+    def current_pose(self) -> torch.Tensor:
+        """The pose the body is posed with: ``params.pose`` (axis-angle), or with
+        ``pose_space='latent'`` the root of ``params.pose`` and decode(z) ∘ δ as (1, J, 3, 3)."""
+        if self._latent is None:
+            return self.params.pose
+        body = self.pose_prior.compose(self._latent.z, self._latent.residual)[:, 1:]
+        return torch.cat([roma.rotvec_to_rotmat(self.params.pose[:, :1]), body], dim=1)
+
+    @torch.no_grad()
+    def start_latent_pose(self) -> None:
+        """Switch to θ = decode(z) ∘ δ with z = μ_enc(θ) of the current pose and δ = 0."""
+        z, _ = self.pose_prior.encode(self.params.pose.detach())
+        delta = torch.zeros(1, self.body.num_joints - 1, 3, dtype=z.dtype)
+        self._latent = LatentPose(z.clone().requires_grad_(True), delta.requires_grad_(True))
+
+    @torch.no_grad()
+    def sync_pose(self) -> None:
+        """Write the latent pose back into ``params.pose`` (axis-angle)."""
+        if self._latent is not None:
+            self.params.pose[:, 1:] = roma.rotmat_to_rotvec(self.current_pose()[:, 1:])
+
     # ------------------------------------------------------------------- step
     def _to_camera(self, v: torch.Tensor) -> torch.Tensor:
         s = torch.exp(self.params.log_focal)
@@ -768,7 +826,8 @@ class Fitter:
         """Pose body and garments; render their differentiable masks unless ``render`` is False."""
         p = self.params
         t = time.perf_counter()
-        out = self.body(p.betas, p.pose, p.transl)
+        pose = self.current_pose()
+        out = self.body(p.betas, pose, p.transl)
         self.timing["body"] += time.perf_counter() - t
         meshes = [MeshInput(self._to_camera(out.vertices[0]), self.body.faces, LABEL_OF["body"])]
         posed = {}
@@ -779,7 +838,7 @@ class Fitter:
                 if g.vertices is None:
                     continue
                 x = self._garment_points(g, with_latent_grad=True)
-                v = drape(self.body, g.inputs, p.betas, p.pose, out, x,
+                v = drape(self.body, g.inputs, p.betas, pose, out, x,
                           g.model.skinning.pose_displacement if g.model.skinning is not None else None)[0]
                 if self._collider is not None:
                     t = time.perf_counter()
@@ -860,7 +919,11 @@ class Fitter:
         if stage == "global" and self._facing > 0:
             f = roma.rotvec_to_rotmat(p.pose[0, 0])[:, 2]  # the body's forward axis in the camera frame
             terms["facing"] = self._facing * f[0] ** 2 / (f[0] ** 2 + f[2] ** 2 + 1e-12)
-        if self.pose_prior is not None and stage != "global":
+        if self._latent is not None:
+            lat = self._latent
+            terms["pose_prior"] = (c.w_pose_latent * (lat.z ** 2).sum()
+                                   + c.w_pose_residual * self.pose_prior.residual_cost(lat.residual).sum())
+        elif self.pose_prior is not None and stage != "global":
             terms["pose_prior"] = c.w_pose_prior * self.pose_prior.energy(p.pose).mean()
         if self.shape_prior is not None and stage != "global":
             terms["shape_prior"] = c.w_shape_prior * self.shape_prior.energy(p.betas).mean()
@@ -882,7 +945,7 @@ class Fitter:
         if self._smplicit is None:  # the point pool, once: the body is fixed
             p = self.params
             with torch.no_grad():
-                out = self.body(p.betas, p.pose, p.transl)
+                out = self.body(p.betas, self.current_pose(), p.transl)
             self._smplicit = {name: SmplicitTargets(self.body, p.betas.detach(), out, name, LABEL_OF[name], self.target,
                                                     self.camera.project, self._to_camera, seed=self.config.seed)
                               for name in self.garments}
@@ -934,6 +997,25 @@ class Fitter:
         ji, ci = b.joint_index(joint), b.joint_index(child)
         axis = torch.linalg.cross(rj[ci] - rj[ji], torch.tensor([0.0, 0.0, 1.0]))
         return out.transforms[0, b.parents[ji], :3, :3] @ (axis / axis.norm())
+
+    @torch.no_grad()
+    def _limb_flips(self, it: int) -> list[str]:
+        """:meth:`try_limb_flips` on the axis-angle pose; with a latent pose, the flipped pose is
+        then split into (z, δ) exactly (:meth:`PosePrior.split`), δ kept when it is frozen."""
+        lat = self._latent
+        if lat is None:
+            return self.try_limb_flips(it)
+        self.sync_pose()
+        self._latent = None  # the candidates are posed (and their prior scored) as angles
+        try:
+            made = self.try_limb_flips(it)
+        finally:
+            self._latent = lat
+        if made:
+            z, delta = self.pose_prior.split(self.params.pose)
+            lat.z.copy_(z)
+            lat.residual.copy_(delta)
+        return made
 
     @torch.no_grad()
     def try_limb_flips(self, it: int) -> list[str]:
@@ -992,6 +1074,9 @@ class Fitter:
         groups = [{"params": [p.transl], "lr": c.lr_transl}]
         # the whole pose; in the `global` stage run() zeroes the gradient of all joints but the root
         groups.append({"params": [p.pose], "lr": c.lr_pose})
+        if self._latent is not None:  # p.pose then only carries the root
+            groups += [{"params": [self._latent.z], "lr": c.lr_pose_latent},
+                       {"params": [self._latent.residual], "lr": c.lr_pose}]
         if self.optimise_focal:
             groups.append({"params": [p.log_focal], "lr": c.lr_focal})
         if stage in ("body", "garments"):
@@ -1035,14 +1120,17 @@ class Fitter:
             t_stage = time.perf_counter()
             if stage == "body" and c.lift_limbs and self._kp_names and (self._init or {}).get("pose") is None:
                 self.lift_limbs()
+            if stage == "body" and n > 0 and c.pose_space == "latent" and self.pose_prior is not None:
+                self.start_latent_pose()
             if stage == "garments" and c.latent_search:
                 self.choose_latents()
             opt = self._optimizer(stage)
             base_lrs = [grp["lr"] for grp in opt.param_groups]
             for i in range(n):
                 self._kp_sigma = _keypoint_sigma_schedule(c, stage, i, *iters[:2])
-                if stage == "body" and c.limb_flip_at > 0 and i == int(c.limb_flip_at * n) and self.try_limb_flips(it_global):
-                    opt.state.pop(self.params.pose, None)  # Adam's moments belong to the other branch
+                if stage == "body" and c.limb_flip_at > 0 and i == int(c.limb_flip_at * n) and self._limb_flips(it_global):
+                    for t in [self.params.pose] + (self._latent.tensors() if self._latent else []):
+                        opt.state.pop(t, None)  # Adam's moments belong to the other branch
                 final = {"garments": c.garment_lr_final, "body": c.body_lr_final}.get(stage, 1.0)
                 if final != 1.0:
                     for grp, lr in zip(opt.param_groups, base_lrs):
@@ -1063,7 +1151,10 @@ class Fitter:
                 self.timing["backward"] += time.perf_counter() - t
                 if stage == "global" and self.params.pose.grad is not None:
                     self.params.pose.grad[:, 1:] = 0.0  # only the global orientation moves
-                for prm in [self.params.pose, self.params.betas, self.params.transl]:
+                if self._latent is not None and stage == "body" and i < c.latent_pose_fraction * n:
+                    self._latent.residual.grad = None  # δ stays 0: Adam skips it
+                for prm in [self.params.pose, self.params.betas, self.params.transl,
+                            *(self._latent.tensors() if self._latent else [])]:
                     if prm.grad is not None:
                         torch.nan_to_num_(prm.grad, nan=0.0, posinf=0.0, neginf=0.0)
                 opt.step()
@@ -1074,6 +1165,8 @@ class Fitter:
                 it_global += 1
             self.seconds[stage] = time.perf_counter() - t_stage
         self._level_now = (self.renderer, self.target)
+        self.sync_pose()
+        self._latent = None
         return self._result()
 
     @torch.no_grad()

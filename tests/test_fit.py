@@ -481,3 +481,63 @@ def test_limb_flip_kept_when_the_loss_prefers_it(anny_body):
     assert new[knee, 2] < new[hip, 2] < out.joints[0, knee, 2]  # the knee came in front of the hip
     assert (cam.project(new[knee][None]) - cam.project(out.joints[0, knee][None])).norm() < 1.0
     assert f.limb_flips == made and f.timing["limb_flips"] > 0
+
+
+def test_latent_pose_space(anny_body):
+    """pose_space='latent': the body stage starts at decode(μ_enc(θ)) with δ = 0, δ stays 0 for
+    the first latent_pose_fraction of it and then moves, the prior term is w_z‖z‖² + w_δ cost(δ),
+    the result's axis-angle pose is the composed one, and a limb flip is re-split exactly."""
+    from dig_models.body.lbs import pose_to_rotmat
+    from dig_models.pose_prior import load_pose_prior
+
+    prior = load_pose_prior("cmu_mb")
+    pose, transl = upright((0.0, 0.1, 3.0))
+    for j, rv in (("LeftForeArm", (0.0, 0.0, 0.9)), ("RightLeg", (0.7, 0.0, 0.0))):
+        pose[0, anny_body.joint_index(j)] = torch.tensor(rv)
+    target = body_render(anny_body, pose, transl)
+    start, _ = upright((0.0, 0.1, 3.0))
+    init = {"pose": start[0].numpy(), "transl": transl[0].numpy(), "betas": np.zeros(anny_body.num_betas)}
+    cfg = FitConfig(iters=16, stage_fractions=(0.25, 0.75, 0.0), latent_pose_fraction=0.5, w_pose_residual=0.01)
+    seen = []
+
+    def progress(stage, i, n, terms):
+        lat = f._latent
+        seen.append((stage, i, n, None if lat is None else float(lat.residual.detach().abs().max()), terms.get("pose_prior"),
+                     f.current_pose().detach().clone()))
+
+    f = Fitter(anny_body, {}, target, CAM, cfg, pose_prior=prior, init=init, progress=progress)
+    res = f.run()
+    body_iters = [s for s in seen if s[0] == "body"]
+    assert [s[3] for s in seen if s[0] == "global"] == [None, None, None, None]  # angles in the global stage
+    assert len(body_iters) == 12
+    assert all(s[3] == 0.0 for s in body_iters[:6]) and body_iters[-1][3] > 0.0
+    assert all(s[4] is not None for s in body_iters)
+    assert f._latent is None  # back to angles for the result
+    assert torch.allclose(pose_to_rotmat(res.body.pose), pose_to_rotmat(seen[-1][5]), atol=1e-5)
+    # the first body iterate was posed with decode(μ_enc(θ)) (one Adam step of z away)
+    with torch.no_grad():
+        z0, _ = prior.encode(start)
+        first = prior.decode_rotmat(z0)[:, 1:]
+    assert (body_iters[0][5][:, 1:] - first).abs().max() < 0.2
+    assert res.iou["body"] > 0.6
+
+    # angles: no latent pose, the energy on θ
+    g = Fitter(anny_body, {}, target, CAM, replace(cfg, pose_space="angles", iters=6), pose_prior=prior, init=init)
+    g.run()
+    assert g._latent is None and g.history[-1]["pose_prior"] > 0
+
+    # a limb flip (here: any change try_limb_flips makes to params.pose) is split exactly into (z, δ)
+    h = Fitter(anny_body, {}, target, CAM, cfg, pose_prior=prior, init=init)
+    h.start_latent_pose()
+    flipped = pose.clone()
+
+    def fake_flips(it):
+        h.params.pose.data.copy_(flipped)
+        return ["LeftForeArm:both"]
+
+    h.try_limb_flips = fake_flips
+    assert h._limb_flips(0) == ["LeftForeArm:both"]
+    assert h._latent is not None
+    assert torch.allclose(h.current_pose().detach(), pose_to_rotmat(flipped), atol=1e-5)
+    with pytest.raises(ValueError, match="pose_space"):
+        FitConfig(pose_space="quaternions")

@@ -80,6 +80,34 @@ def test_energy_is_differentiable(prior):
         prior.float()
 
 
+def test_compose_split_round_trip_and_gradients(prior):
+    """compose(split(θ)) = θ; the residual energy there equals the energy; compose and the
+    residual cost are differentiable at δ = 0 (where the fit starts) by finite differences."""
+    from dig_models.body.lbs import pose_to_rotmat
+
+    p64 = prior.double()
+    try:
+        torch.manual_seed(0)
+        pose = torch.randn(3, 31, 3, dtype=torch.float64) * 0.4
+        z, delta = p64.split(pose)
+        assert delta.shape == (3, 30, 3)
+        rot = p64.compose(z, delta)
+        assert torch.allclose(rot[:, 1:], pose_to_rotmat(pose)[:, 1:], atol=1e-10)
+        assert torch.allclose(rot[:, 0], torch.eye(3, dtype=torch.float64).expand(3, 3, 3))
+        assert torch.allclose(p64.residual_energy(z, delta), p64.energy(pose), rtol=1e-9)
+        # with δ = 0 the pose is the decoded one and only ‖z‖² is left
+        zero = torch.zeros_like(delta)
+        assert torch.allclose(p64.compose(z, zero), p64.decode_rotmat(z), atol=1e-12)
+        assert torch.allclose(p64.residual_energy(z, zero), (z * z).sum(-1))
+        z1 = z[:1].clone().requires_grad_()
+        d1 = zero[:1].clone().requires_grad_()
+        assert torch.autograd.gradcheck(lambda a, b: p64.compose(a, b), (z1, d1), eps=1e-6, atol=1e-5, rtol=1e-3,
+                                        fast_mode=True)
+        assert torch.autograd.gradcheck(lambda b: p64.residual_cost(b), (d1,), eps=1e-6, atol=1e-5, rtol=1e-3)
+    finally:
+        prior.float()
+
+
 @needs_corpus
 def test_heldout_energy_lower_than_random(prior, heldout):
     from dig_models.pose_prior import random_joint_angle_poses
@@ -110,18 +138,23 @@ def test_heldout_reconstruction_degrees(prior, heldout):
 
 
 def keypoint_fit(prior, kin, gt_pose: torch.Tensor, mode: str, steps: int = 300, lr: float = 0.05,
-                 weight: float = 10.0) -> tuple[float, float]:
+                 weight: float | None = None, residual_weight: float = 3.0) -> tuple[float, float]:
     """Fit body joint rotations to 2D keypoints of a synthetic render (projected joints).
 
     The body (root orientation and translation known) stands 3 m in front of a
     256×256, 40° camera, facing it. ``mode``: ``'none'`` optimises θ alone, ``'energy'``
-    adds ``weight · prior.energy(θ)``, ``'latent'`` optimises z with θ = decode(z).
+    adds ``weight · prior.energy(θ)``, ``'latent'`` optimises z with θ = decode(z),
+    ``'residual'`` optimises θ = decode(z) ∘ δ (:meth:`PosePrior.compose`) from z = 0, δ = 0 as the
+    fit's ``pose_space='latent'`` does: the first half of the steps z alone (as ``'latent'``), then
+    z and δ with ``weight · prior.residual_energy(z, δ, residual_weight)``.
 
     Returns:
         (mean 3D error of the compared joints in mm, mean 2D residual in px).
     """
     from fitting.camera import Camera
 
+    if weight is None:
+        weight = 0.3 if mode == "residual" else 10.0
     cj, cr, parents, names = kin
     k = [names.index(n) for n in COMPARED_JOINTS]
     cam = Camera.default(256, 256, 40.0)
@@ -133,23 +166,31 @@ def keypoint_fit(prior, kin, gt_pose: torch.Tensor, mode: str, steps: int = 300,
     gt_joints = joints_from_pose(gt_pose, cj, cr, parents)
     target = project(gt_joints)[:, k]
     b = len(gt_pose)
-    var = torch.zeros(b, prior.config.latent_dim if mode == "latent" else 31 * 3, requires_grad=True)
-    opt = torch.optim.Adam([var], lr=lr)
+    latent = mode in ("latent", "residual")
+    var = torch.zeros(b, prior.config.latent_dim if latent else 31 * 3, requires_grad=True)
+    delta = torch.zeros(b, 30, 3, requires_grad=True)
+    opt = torch.optim.Adam([var] + ([delta] if mode == "residual" else []), lr=lr)
 
     def current():
         if mode == "latent":
             return prior.decode(var)
+        if mode == "residual":
+            return prior.compose(var, delta)
         return torch.cat([torch.zeros(b, 1, 3), var.reshape(b, 31, 3)[:, 1:]], 1)
 
-    for _ in range(steps):
+    for i in range(steps):
         pose = current()
         loss = ((project(joints_from_pose(pose, cj, cr, parents))[:, k] - target) ** 2).sum(-1).mean()
         if mode == "energy":
             loss = loss + weight * prior.energy(pose).mean()
-        elif mode == "latent":
+        elif mode == "latent" or (mode == "residual" and i < steps // 2):
             loss = loss + 1e-3 * (var**2).sum(-1).mean()
+        elif mode == "residual":
+            loss = loss + weight * prior.residual_energy(var, delta, residual_weight).mean()
         opt.zero_grad()
         loss.backward()
+        if mode == "residual" and i < steps // 2:
+            delta.grad = None  # δ stays 0
         opt.step()
     with torch.no_grad():
         j = joints_from_pose(current(), cj, cr, parents)
@@ -172,13 +213,18 @@ def test_keypoint_fit_closer_with_prior(prior, body, heldout):
         none3d, none2d = keypoint_fit(prior, kin, gt, "none")
         prior3d, prior2d = keypoint_fit(prior, kin, gt, "energy")
         lat3d, lat2d = keypoint_fit(prior, kin, gt, "latent")
+        res3d, res2d = keypoint_fit(prior, kin, gt, "residual")
     finally:
         torch.set_num_threads(threads)
     print(f"keypoint fit on {len(gt)} held-out poses, 3D joint error: no prior {none3d:.0f} mm "
-          f"({none2d:.1f} px), energy prior {prior3d:.0f} mm ({prior2d:.1f} px), latent {lat3d:.0f} mm ({lat2d:.1f} px)")
+          f"({none2d:.1f} px), energy prior {prior3d:.0f} mm ({prior2d:.1f} px), latent {lat3d:.0f} mm ({lat2d:.1f} px), "
+          f"latent then residual {res3d:.0f} mm ({res2d:.1f} px)")
     assert none2d < 2.0  # the 2D fit itself converged: the difference is the depth ambiguity
     assert prior3d < 0.9 * none3d
     assert lat3d < none3d
+    # the fit's pose_space='latent' schedule: closer than the energy on θ, and the residual lets
+    # the 2D fit converge further than the decoder alone
+    assert res3d < 0.8 * prior3d and res2d < lat2d
 
 
 def test_training_runs_and_resumes(tmp_path):
