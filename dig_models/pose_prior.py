@@ -7,7 +7,10 @@ decoder MLP → 6D per joint → Gram–Schmidt → rotation matrices. For fitti
 
 * an energy ``energy(pose) = ‖μ_enc(θ)‖² + w‖R(θ) − R(decode(μ_enc(θ)))‖²`` (B,) (VPoser's
   ‖μ‖² plus a reconstruction term, see :meth:`PosePrior.energy`), differentiable w.r.t. the pose, and
-* a latent parametrisation ``pose = decode(z)`` (root zero), so an optimiser may work in z.
+* a latent parametrisation ``pose = decode(z)`` (root zero), so an optimiser may work in z, and
+  its extension θ = decode(z) ∘ δ with a per-joint residual δ (:meth:`PosePrior.compose`,
+  :meth:`PosePrior.split`, :meth:`PosePrior.residual_energy`): the image fit's
+  ``FitConfig.pose_space='latent'``.
 
 Trained by :mod:`dig_models.pose_prior_train` (``dig train pose-prior``); shipped weights
 live in ``dig_models/weights/pose_prior/<name>.safetensors`` with their config in the

@@ -328,8 +328,14 @@ class FitConfig:
             prior's manifold; for the first ``latent_pose_fraction`` of the ``body`` stage only
             z moves (the pose stays a decoded one), then δ is freed; the prior term is
             ``w_pose_latent`` ‖z‖² + ``w_pose_residual`` Σ‖R(δ_j) − I‖². Limb flips re-split the
-            flipped pose into (z, δ) exactly. Without a pose prior: ``angles``. See the module
-            doc for the measurements. (Default: latent)
+            flipped pose into (z, δ) exactly. ``best``: the ``body`` stage runs in both from the
+            same start and the branch with the lower data terms (silhouette + keypoints, one
+            render, :meth:`Fitter.data_score`) goes on (+1 body stage, ~6 s per fit). Why: on
+            ``dig eval-synthetic --n 20 --variants ours_no_init`` (session 17) each space alone
+            gave a centred body MVE of 86.8 (angles) and 88.9 mm (latent), but they fail on
+            different items (latent: 152 → 25 mm on one, 39 → 125 on another), and keeping per
+            item the fit with the lower final loss gave 72.0 mm. Without a pose prior:
+            ``angles``. (Default: best)
         latent_pose_fraction: share of the ``body`` stage in which δ stays 0. (Default: 0.5)
         w_pose_latent / w_pose_residual: weights of ‖z‖² and of the residual's cost.
             (Default: 0.006 / 0.02)
@@ -386,7 +392,7 @@ class FitConfig:
     lift_limbs: bool = True
     w_facing: float = 3.0
     pose_prior: str = "cmu_mb"
-    pose_space: str = "latent"
+    pose_space: str = "best"
     latent_pose_fraction: float = 0.5
     w_pose_latent: float = 0.006
     w_pose_residual: float = 0.02
@@ -401,8 +407,8 @@ class FitConfig:
             raise ValueError("garment_loss='smplicit' fits the garments on a fixed body: set optimise_body=False")
         if self.latent_prior_centre not in ("start", "mean"):
             raise ValueError(f"latent_prior_centre must be 'start' or 'mean', got {self.latent_prior_centre!r}")
-        if self.pose_space not in ("angles", "latent"):
-            raise ValueError(f"pose_space must be 'angles' or 'latent', got {self.pose_space!r}")
+        if self.pose_space not in ("angles", "latent", "best"):
+            raise ValueError(f"pose_space must be 'angles', 'latent' or 'best', got {self.pose_space!r}")
         if not 0.0 <= self.latent_pose_fraction <= 1.0:
             raise ValueError(f"latent_pose_fraction must lie in [0, 1], got {self.latent_pose_fraction}")
         if self.latent_search_skinning not in ("closest", "learned"):
@@ -527,6 +533,7 @@ class FitResult:
     interpenetration: dict[str, float] = field(default_factory=dict)  # IR (%) per garment vs the fitted body
     latent_search: dict[str, dict] = field(default_factory=dict)  # per garment: candidates' losses, the one chosen
     limb_flips: list[str] = field(default_factory=list)  # depth flips kept, "joint:upper|lower|both"
+    pose_space: dict = field(default_factory=dict)  # the body stage's parametrisation; 'best': both branches' scores
 
 
 def default_camera(width: int, height: int) -> Camera:
@@ -629,6 +636,8 @@ class Fitter:
         self._facing = config.w_facing if (init or {}).get("pose") is None else 0.0
         self._kp_sigma = config.keypoint_sigma
         self._latent: LatentPose | None = None  # pose_space='latent', from the body stage on
+        self.pose_space_scores: dict[str, float] = {}  # pose_space='best': each branch's data terms
+        self.pose_space_chosen = ""
 
     def _level(self, w: int, h: int, spp: int, device: str):
         """(camera, renderer, target) at w × h pixels; the full-resolution target is area-averaged."""
@@ -1120,54 +1129,117 @@ class Fitter:
             t_stage = time.perf_counter()
             if stage == "body" and c.lift_limbs and self._kp_names and (self._init or {}).get("pose") is None:
                 self.lift_limbs()
-            if stage == "body" and n > 0 and c.pose_space == "latent" and self.pose_prior is not None:
-                self.start_latent_pose()
             if stage == "garments" and c.latent_search:
                 self.choose_latents()
-            opt = self._optimizer(stage)
-            base_lrs = [grp["lr"] for grp in opt.param_groups]
-            for i in range(n):
-                self._kp_sigma = _keypoint_sigma_schedule(c, stage, i, *iters[:2])
-                if stage == "body" and c.limb_flip_at > 0 and i == int(c.limb_flip_at * n) and self._limb_flips(it_global):
-                    for t in [self.params.pose] + (self._latent.tensors() if self._latent else []):
-                        opt.state.pop(t, None)  # Adam's moments belong to the other branch
-                final = {"garments": c.garment_lr_final, "body": c.body_lr_final}.get(stage, 1.0)
-                if final != 1.0:
-                    for grp, lr in zip(opt.param_groups, base_lrs):
-                        grp["lr"] = lr * cosine_factor(i, n, final)
-                if stage == "garments" and c.garment_loss == "smplicit":
-                    total, terms = self.smplicit_loss()
+            if stage == "body" and n > 0 and self.pose_prior is not None and c.pose_space != "angles":
+                if c.pose_space == "best":
+                    self._body_stage_both(n, it_global, iters)
                 else:
-                    if stage == "garments":
-                        self._level_now = self.fine_level if i >= n - c.fine_iters else self.garment_level
-                        if i % c.reextract_every == 0:
-                            for g in self.garments.values():
-                                self._extract(g)
-                    out, posed, masks = self.render_all(stage, it_global)
-                    total, terms = self.loss(stage, out, masks, posed)
-                opt.zero_grad()
-                t = time.perf_counter()
-                total.backward()
-                self.timing["backward"] += time.perf_counter() - t
-                if stage == "global" and self.params.pose.grad is not None:
-                    self.params.pose.grad[:, 1:] = 0.0  # only the global orientation moves
-                if self._latent is not None and stage == "body" and i < c.latent_pose_fraction * n:
-                    self._latent.residual.grad = None  # δ stays 0: Adam skips it
-                for prm in [self.params.pose, self.params.betas, self.params.transl,
-                            *(self._latent.tensors() if self._latent else [])]:
-                    if prm.grad is not None:
-                        torch.nan_to_num_(prm.grad, nan=0.0, posinf=0.0, neginf=0.0)
-                opt.step()
-                terms.update(stage=STAGES.index(stage), iteration=it_global, total=float(total.detach()))
-                self.history.append(terms)
-                if self.progress is not None:
-                    self.progress(stage, i, n, terms)
-                it_global += 1
+                    self.start_latent_pose()
+                    self._run_stage(stage, n, it_global, iters)
+            else:
+                self._run_stage(stage, n, it_global, iters)
+            it_global += n
             self.seconds[stage] = time.perf_counter() - t_stage
         self._level_now = (self.renderer, self.target)
         self.sync_pose()
         self._latent = None
         return self._result()
+
+    def _run_stage(self, stage: str, n: int, it_global: int, iters: list[int]) -> None:
+        """``n`` Adam iterations of ``stage``; ``it_global``: the first one's number (render seeds)."""
+        c = self.config
+        opt = self._optimizer(stage)
+        base_lrs = [grp["lr"] for grp in opt.param_groups]
+        for i in range(n):
+            self._kp_sigma = _keypoint_sigma_schedule(c, stage, i, *iters[:2])
+            if stage == "body" and c.limb_flip_at > 0 and i == int(c.limb_flip_at * n) and self._limb_flips(it_global):
+                for t in [self.params.pose] + (self._latent.tensors() if self._latent else []):
+                    opt.state.pop(t, None)  # Adam's moments belong to the other branch
+            final = {"garments": c.garment_lr_final, "body": c.body_lr_final}.get(stage, 1.0)
+            if final != 1.0:
+                for grp, lr in zip(opt.param_groups, base_lrs):
+                    grp["lr"] = lr * cosine_factor(i, n, final)
+            if stage == "garments" and c.garment_loss == "smplicit":
+                total, terms = self.smplicit_loss()
+            else:
+                if stage == "garments":
+                    self._level_now = self.fine_level if i >= n - c.fine_iters else self.garment_level
+                    if i % c.reextract_every == 0:
+                        for g in self.garments.values():
+                            self._extract(g)
+                out, posed, masks = self.render_all(stage, it_global)
+                total, terms = self.loss(stage, out, masks, posed)
+            opt.zero_grad()
+            t = time.perf_counter()
+            total.backward()
+            self.timing["backward"] += time.perf_counter() - t
+            if stage == "global" and self.params.pose.grad is not None:
+                self.params.pose.grad[:, 1:] = 0.0  # only the global orientation moves
+            if self._latent is not None and stage == "body" and i < c.latent_pose_fraction * n:
+                self._latent.residual.grad = None  # δ stays 0: Adam skips it
+            for prm in [self.params.pose, self.params.betas, self.params.transl,
+                        *(self._latent.tensors() if self._latent else [])]:
+                if prm.grad is not None:
+                    torch.nan_to_num_(prm.grad, nan=0.0, posinf=0.0, neginf=0.0)
+            opt.step()
+            terms.update(stage=STAGES.index(stage), iteration=it_global, total=float(total.detach()))
+            self.history.append(terms)
+            if self.progress is not None:
+                self.progress(stage, i, n, terms)
+            it_global += 1
+
+    def total_iterations(self) -> int:
+        """Adam iterations :meth:`run` takes (``pose_space='best'`` runs the body stage twice)."""
+        c = self.config
+        iters = c.stage_iters(bool(self.garments))
+        both = c.pose_space == "best" and self.pose_prior is not None and iters[1] > 0
+        return sum(iters) + (iters[1] if both else 0)
+
+    @torch.no_grad()
+    def data_score(self, it: int) -> float:
+        """The body stage's data terms (silhouette, keypoints) of the current body, one render
+        with seed ``it``: what :meth:`_body_stage_both` compares (each branch has its own prior)."""
+        out, posed, masks = self.render_all("body", it)
+        _, terms = self.loss("body", out, masks, posed)
+        return sum(v for k, v in terms.items() if k in ("silhouette", "keypoints", "iou"))
+
+    def _snapshot(self) -> dict:
+        p = self.params
+        lat = self._latent
+        return {"params": [t.detach().clone() for t in (p.betas, p.pose, p.transl, p.log_focal)],
+                "latent": None if lat is None else [t.detach().clone() for t in lat.tensors()],
+                "limb_flips": list(self.limb_flips)}
+
+    @torch.no_grad()
+    def _restore(self, snap: dict) -> None:
+        p = self.params
+        for t, v in zip((p.betas, p.pose, p.transl, p.log_focal), snap["params"]):
+            t.copy_(v)
+        self._latent = None if snap["latent"] is None else LatentPose(
+            *(v.clone().requires_grad_(True) for v in snap["latent"]))
+        self.limb_flips = list(snap["limb_flips"])
+
+    def _body_stage_both(self, n: int, it_global: int, iters: list[int]) -> None:
+        """``pose_space='best'``: the body stage from the same start in angles and in the latent
+        space; the branch whose final body has the lower :meth:`data_score` goes on."""
+        start = self._snapshot()
+        branches = {}
+        for space in ("angles", "latent"):
+            self._restore(start)
+            if space == "latent":
+                self.start_latent_pose()
+            h0 = len(self.history)
+            self._run_stage("body", n, it_global, iters)
+            score = self.data_score(it_global + n)
+            branches[space] = (score, self._snapshot(), self.history[h0:])
+            del self.history[h0:]
+            logger.info("body stage in %s: data terms %.4f", space, score)
+        best = min(branches, key=lambda k: branches[k][0])
+        self._restore(branches[best][1])
+        self.history.extend(branches[best][2])
+        self.pose_space_scores = {k: v[0] for k, v in branches.items()}
+        self.pose_space_chosen = best
 
     @torch.no_grad()
     def _result(self) -> FitResult:
@@ -1199,7 +1271,9 @@ class Fitter:
                          fitted_camera, masks, self.target, ious, self.history, dict(self.seconds), ir,
                          {k: {"losses": [x if math.isfinite(x) else None for x in v], "chosen": int(np.argmin(v)),
                               "candidates": self.latent_candidate_names[k]} for k, v in self.latent_scores.items()},
-                         list(self.limb_flips))
+                         list(self.limb_flips),
+                         {"chosen": self.pose_space_chosen or self.config.pose_space,
+                          **({"data_terms": self.pose_space_scores} if self.pose_space_scores else {})})
 
 
 def _keypoint_sigma_schedule(c: "FitConfig", stage: str, i: int, n_global: int, n_body: int) -> float:

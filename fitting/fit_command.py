@@ -105,6 +105,7 @@ def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", d
 
     fitter = Fitter(body, garment_models, target, cam, config, pose_prior, shape_prior, kp, inputs.body_init,
                     optimise_focal=inputs.camera is None, device=device, progress=progress)
+    bar.total = fitter.total_iterations()  # pose_space='best' runs the body stage twice
     result = fitter.run()
     bar.close()
     # report the camera at the input's resolution

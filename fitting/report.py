@@ -133,6 +133,7 @@ def write_outputs(out_dir: str | Path, result: FitResult, body_model_name: str, 
             "garments": garments,
             "latent_search": result.latent_search,
             "limb_flips": result.limb_flips,
+            "pose_space": result.pose_space,
             **extra_report,
         }
         (tmp / "params.json").write_text(json.dumps(params, indent=2))

@@ -497,7 +497,8 @@ def test_latent_pose_space(anny_body):
     target = body_render(anny_body, pose, transl)
     start, _ = upright((0.0, 0.1, 3.0))
     init = {"pose": start[0].numpy(), "transl": transl[0].numpy(), "betas": np.zeros(anny_body.num_betas)}
-    cfg = FitConfig(iters=16, stage_fractions=(0.25, 0.75, 0.0), latent_pose_fraction=0.5, w_pose_residual=0.01)
+    cfg = FitConfig(iters=16, stage_fractions=(0.25, 0.75, 0.0), latent_pose_fraction=0.5, w_pose_residual=0.01,
+                    pose_space="latent")
     seen = []
 
     def progress(stage, i, n, terms):
@@ -541,3 +542,35 @@ def test_latent_pose_space(anny_body):
     assert torch.allclose(h.current_pose().detach(), pose_to_rotmat(flipped), atol=1e-5)
     with pytest.raises(ValueError, match="pose_space"):
         FitConfig(pose_space="quaternions")
+
+
+def test_best_pose_space_keeps_the_better_branch(anny_body):
+    """pose_space='best' runs the body stage in angles and in the latent space from the same
+    start and goes on with the branch of lower data terms; the history holds that branch only."""
+    from dig_models.body.lbs import pose_to_rotmat
+    from dig_models.pose_prior import load_pose_prior
+
+    prior = load_pose_prior("cmu_mb")
+    pose, transl = upright((0.0, 0.1, 3.0))
+    pose[0, anny_body.joint_index("LeftForeArm")] = torch.tensor([0.0, 0.0, 0.9])
+    target = body_render(anny_body, pose, transl)
+    start, _ = upright((0.0, 0.1, 3.0))
+    init = {"pose": start[0].numpy(), "transl": transl[0].numpy(), "betas": np.zeros(anny_body.num_betas)}
+    cfg = FitConfig(iters=12, stage_fractions=(0.25, 0.75, 0.0), pose_space="best")
+    calls = []
+    f = Fitter(anny_body, {}, target, CAM, cfg, pose_prior=prior, init=init,
+               progress=lambda stage, i, n, terms: calls.append(stage))
+    assert f.total_iterations() == 12 + 9
+    res = f.run()
+    assert len(calls) == 21 and len(f.history) == 12
+    assert set(res.pose_space["data_terms"]) == {"angles", "latent"}
+    chosen = res.pose_space["chosen"]
+    assert res.pose_space["data_terms"][chosen] == min(res.pose_space["data_terms"].values())
+    # the chosen branch's last iterate is the result: its history's last prior term is its own kind
+    last = f.history[-1]
+    assert last["stage"] == 1 and last["iteration"] == 11
+    # rerun the chosen space alone: the same start and seeds give the same final body
+    g = Fitter(anny_body, {}, target, CAM, replace(cfg, pose_space=chosen), pose_prior=prior, init=init)
+    alone = g.run()
+    assert torch.allclose(pose_to_rotmat(alone.body.pose), pose_to_rotmat(res.body.pose), atol=2e-3)
+    assert alone.pose_space == {"chosen": chosen}
