@@ -151,6 +151,26 @@ spine and hips untwisted, and re-optimised for 40 body-stage iterations reached 
 the unturned fit (0.2207 against 0.2203) and a worse MVE (65.3 against 61.1 mm): the loss hardly
 sees the pelvis' own turn.
 
+Session 17 (a fresh machine; every row below run in this session, the same 20 items):
+``FitConfig.pose_space``, the body joints fitted as θ (``angles``, all sessions before), as θ =
+decode(z) ∘ δ in the pose prior's latent space (``latent``: z alone for the first half of the body
+stage, then a penalised residual δ), or the body stage run both ways and the branch with the lower
+data terms kept (``best``, the default). ours_no_init (out/eval_s17_angles, out/eval_s17_angles2,
+out/eval_s17_latent, out/eval_s17_best):
+
+| fit | centred MVE mean / median (mm) | mean IoU (upper, lower) | notes |
+|---|---|---|---|
+| angles | 86.8 / 72.3 | 0.904, 0.895 | |
+| angles, a second run | 86.3 / 71.9 | | keeping per item the run with the lower final loss: 85.7 mm |
+| latent | 88.9 / 63.8 | 0.905, 0.883 | keeping per item the lower final loss of angles and latent: 72.0 mm |
+| best | 78.7 / 65.9 | 0.905, 0.898 | latent kept on 7 of 20 items; better than angles on 11 of 20 |
+
+The two spaces fail on different items (latent: 152 → 25 mm on item 012, 39 → 125 mm on item 007),
+while two runs of the same space differ little: the gain of ``best`` comes from the second basin,
+not from a restart. Its choice after the body stage is worse than the end-of-fit one (72.0 mm):
+the latent branch's data terms lag at that point (item 012's latent branch, 25 mm in the end, scored
+0.166 against 0.143).
+
 Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks
 (so removing a variant's entry from an item's ``results.json`` redoes just that fit, and

@@ -11,7 +11,7 @@ Stages (measured on the shipped example, see benchmarks/fit.py):
 | stage | optimises | why |
 |---|---|---|
 | ``global`` | t, θ_0, s | place the person before articulating: the silhouette IoU is flat otherwise; without ``--body-init`` the keypoint term uses the trunk's keypoints only (``global_keypoints``) |
-| ``body`` | + θ, β | articulate and shape the body against the person silhouette and body mask; without ``--body-init`` the limbs first jump onto their keypoints (``lift_limbs``), and at 30 % of the stage each limb's depth-mirrored alternatives are tried (``limb_flip_at``; :mod:`fitting.limbs`) |
+| ``body`` | + θ, β | articulate and shape the body against the person silhouette and body mask; without ``--body-init`` the limbs first jump onto their keypoints (``lift_limbs``), and at 30 % of the stage each limb's depth-mirrored alternatives are tried (``limb_flip_at``; :mod:`fitting.limbs`); with ``pose_space='best'`` the stage runs twice, on θ and on θ = decode(z) ∘ δ, and the branch that fits the data better goes on |
 | ``garments`` | + z | garments, with body and garments jointly (occlusions are real) |
 
 Keypoints (OpenPose BODY_25): the 14 that have a joint of the rig (neck, shoulders, elbows,

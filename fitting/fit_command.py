@@ -120,7 +120,7 @@ def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", d
 
 
 def fit_config(iters: int | None = None, resolution: int = 256, seed: int = 0,
-               collision_margin: float | None = None, latent_search: bool = True):
+               collision_margin: float | None = None, latent_search: bool = True, pose_space: str | None = None):
     """The FitConfig of the `dig fit` / `dig batch` flags (None: FitConfig's default), validated."""
     from fitting.fit import FitConfig
 
@@ -136,6 +136,8 @@ def fit_config(iters: int | None = None, resolution: int = 256, seed: int = 0,
         if not collision_margin >= 0:
             raise ValueError(f"--collision-margin must be >= 0 metres, got {collision_margin}")
         cfg = replace(cfg, collision_margin=collision_margin)
+    if pose_space is not None:
+        cfg = replace(cfg, pose_space=pose_space)  # FitConfig refuses an unknown one
     return cfg
 
 
@@ -147,6 +149,9 @@ def add_fit_config_flags(p) -> None:
     p.add_argument("--no-latent-search", action="store_true",
                    help="start every garment's z at the mean code (the paper) instead of the best of the mean "
                         "code and each garment family's mean code")
+    p.add_argument("--pose-space", choices=("best", "angles", "latent"), default=None,
+                   help="body joints fitted as angles, in the pose prior's latent space (plus a residual), or "
+                        "the body stage both ways keeping the better fit (default: FitConfig.pose_space, best)")
 
 
 def _cmd_fit(args) -> int:
@@ -155,7 +160,8 @@ def _cmd_fit(args) -> int:
         raise ValueError(f"{out}: output folder is not empty (use --overwrite to replace its files)")
     inputs = read_inputs(args.seg, args.labels, args.image, args.instances, args.person, args.keypoints, args.camera,
                          args.body_init, args.garments)
-    cfg = fit_config(args.iters, args.resolution, args.seed, args.collision_margin, not args.no_latent_search)
+    cfg = fit_config(args.iters, args.resolution, args.seed, args.collision_margin, not args.no_latent_search,
+                     args.pose_space)
     result = run_fit(inputs, args.out, cfg, args.body, args.device, args.weights, args.skinning)
     ious = ", ".join(f"{k} {v:.3f}" for k, v in result.iou.items())
     print(f"dig fit: {args.out}: IoU {ious}; {result.seconds['total_s']:.1f} s "

@@ -113,6 +113,8 @@ def test_tiny_end_to_end_fit_writes_everything(tmp_path, anny_body, tiny_weights
                             "masks.png", "loss.png"])
     rep = json.loads((out / "report.json").read_text())
     assert rep["iterations"] == 14 and set(rep["iou"]) == {"body", "upper"}
+    assert rep["pose_space"]["chosen"] in ("angles", "latent") and set(rep["pose_space"]["data_terms"]) == {
+        "angles", "latent"}  # the default runs the body stage both ways
     hist = res.history
     assert hist[-1]["silhouette"] < hist[0]["silhouette"]  # the one term present in every stage
     g = [h for h in hist if h["stage"] == 2]
@@ -305,6 +307,15 @@ def test_cosine_factor_and_config_overrides():
     with pytest.raises(ValueError, match="iters takes a int"):
         config_overrides(["iters=abc"])
 
+
+
+def test_fit_config_pose_space_flag():
+    from fitting.fit_command import fit_config
+
+    assert fit_config().pose_space == "best"
+    assert fit_config(pose_space="angles").pose_space == "angles"
+    with pytest.raises(ValueError, match="pose_space"):
+        fit_config(pose_space="euler")
 
 
 def test_keypoint_sigma_schedule():
