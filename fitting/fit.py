@@ -330,11 +330,14 @@ class FitConfig:
             ``w_pose_latent`` ‖z‖² + ``w_pose_residual`` Σ‖R(δ_j) − I‖². Limb flips re-split the
             flipped pose into (z, δ) exactly. ``best``: the ``body`` stage runs in both from the
             same start and the branch with the lower data terms (silhouette + keypoints, one
-            render, :meth:`Fitter.data_score`) goes on (+1 body stage, ~6 s per fit). Why: on
+            render, :meth:`Fitter.data_score`) goes on (+1 body stage, ~6 s per fit); with an
+            initial pose (``--body-init``) ``best`` is ``angles``. Why: on
             ``dig eval-synthetic --n 20 --variants ours_no_init`` (session 17) each space alone
             gave a centred body MVE of 86.8 (angles) and 88.9 mm (latent), but they fail on
             different items (latent: 152 → 25 mm on one, 39 → 125 on another), and keeping per
-            item the fit with the lower final loss gave 72.0 mm. Without a pose prior:
+            item the fit with the lower final loss gave 72.0 mm; ``best`` gave 78.7 mm. From the
+            perturbed starts (``--variants ours``) the latent branch won on 1 of 20 items (and
+            was worse there), so an initial pose keeps to angles. Without a pose prior:
             ``angles``. (Default: best)
         latent_pose_fraction: share of the ``body`` stage in which δ stays 0. (Default: 0.5)
         w_pose_latent / w_pose_residual: weights of ‖z‖² and of the residual's cost.
@@ -1131,8 +1134,8 @@ class Fitter:
                 self.lift_limbs()
             if stage == "garments" and c.latent_search:
                 self.choose_latents()
-            if stage == "body" and n > 0 and self.pose_prior is not None and c.pose_space != "angles":
-                if c.pose_space == "best":
+            if stage == "body" and n > 0 and self.pose_prior is not None and self._pose_space() != "angles":
+                if self._pose_space() == "best":
                     self._body_stage_both(n, it_global, iters)
                 else:
                     self.start_latent_pose()
@@ -1193,8 +1196,13 @@ class Fitter:
         """Adam iterations :meth:`run` takes (``pose_space='best'`` runs the body stage twice)."""
         c = self.config
         iters = c.stage_iters(bool(self.garments))
-        both = c.pose_space == "best" and self.pose_prior is not None and iters[1] > 0
+        both = self._pose_space() == "best" and self.pose_prior is not None and iters[1] > 0
         return sum(iters) + (iters[1] if both else 0)
+
+    def _pose_space(self) -> str:
+        """``config.pose_space``; ``best`` with an initial pose (``--body-init``) is ``angles``."""
+        c = self.config
+        return "angles" if c.pose_space == "best" and (self._init or {}).get("pose") is not None else c.pose_space
 
     @torch.no_grad()
     def data_score(self, it: int) -> float:
@@ -1272,7 +1280,7 @@ class Fitter:
                          {k: {"losses": [x if math.isfinite(x) else None for x in v], "chosen": int(np.argmin(v)),
                               "candidates": self.latent_candidate_names[k]} for k, v in self.latent_scores.items()},
                          list(self.limb_flips),
-                         {"chosen": self.pose_space_chosen or self.config.pose_space,
+                         {"chosen": self.pose_space_chosen or self._pose_space(),
                           **({"data_terms": self.pose_space_scores} if self.pose_space_scores else {})})
 
 

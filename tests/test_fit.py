@@ -557,7 +557,8 @@ def test_latent_pose_space(anny_body):
 
 def test_best_pose_space_keeps_the_better_branch(anny_body):
     """pose_space='best' runs the body stage in angles and in the latent space from the same
-    start and goes on with the branch of lower data terms; the history holds that branch only."""
+    start and goes on with the branch of lower data terms; the history holds that branch only.
+    With an initial pose it is angles alone."""
     from dig_models.body.lbs import pose_to_rotmat
     from dig_models.pose_prior import load_pose_prior
 
@@ -566,8 +567,10 @@ def test_best_pose_space_keeps_the_better_branch(anny_body):
     pose[0, anny_body.joint_index("LeftForeArm")] = torch.tensor([0.0, 0.0, 0.9])
     target = body_render(anny_body, pose, transl)
     start, _ = upright((0.0, 0.1, 3.0))
-    init = {"pose": start[0].numpy(), "transl": transl[0].numpy(), "betas": np.zeros(anny_body.num_betas)}
+    init = {"transl": transl[0].numpy(), "betas": np.zeros(anny_body.num_betas)}
     cfg = FitConfig(iters=12, stage_fractions=(0.25, 0.75, 0.0), pose_space="best")
+    with_pose = Fitter(anny_body, {}, target, CAM, cfg, pose_prior=prior, init={**init, "pose": start[0].numpy()})
+    assert with_pose.total_iterations() == 12 and with_pose._pose_space() == "angles"
     calls = []
     f = Fitter(anny_body, {}, target, CAM, cfg, pose_prior=prior, init=init,
                progress=lambda stage, i, n, terms: calls.append(stage))
