@@ -164,12 +164,16 @@ out/eval_s17_latent, out/eval_s17_best):
 | angles, a second run | 86.3 / 71.9 | | keeping per item the run with the lower final loss: 85.7 mm |
 | latent | 88.9 / 63.8 | 0.905, 0.883 | keeping per item the lower final loss of angles and latent: 72.0 mm |
 | best | 78.7 / 65.9 | 0.905, 0.898 | latent kept on 7 of 20 items; better than angles on 11 of 20 |
+| best, ``--set latent_pose_fraction=0.3`` | 79.1 | 0.905 (all) | δ freed earlier: the same |
+| ours (perturbed start), angles | 48.9 / 45.2 | 0.914, 0.905 | out/eval_s17_ours_angles; centred CD 12.74, 15.05 |
+| ours, best | 51.0 | 0.916, 0.903 | out/eval_s17_ours_best: latent kept on 1 of 20 items, 30 → 59 mm there |
 
 The two spaces fail on different items (latent: 152 → 25 mm on item 012, 39 → 125 mm on item 007),
 while two runs of the same space differ little: the gain of ``best`` comes from the second basin,
 not from a restart. Its choice after the body stage is worse than the end-of-fit one (72.0 mm):
 the latent branch's data terms lag at that point (item 012's latent branch, 25 mm in the end, scored
-0.166 against 0.143).
+0.166 against 0.143). From a perturbed start the angles branch fits the data better on 19 of 20
+items, so with an initial pose ``best`` now runs the angles alone.
 
 Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks
