@@ -174,6 +174,9 @@ not from a restart. Its choice after the body stage is worse than the end-of-fit
 the latent branch's data terms lag at that point (item 012's latent branch, 25 mm in the end, scored
 0.166 against 0.143). From a perturbed start the angles branch fits the data better on 19 of 20
 items, so with an initial pose ``best`` now runs the angles alone.
+Turned people (``--max-yaw 45``, ours_no_init, out/eval_s17_yaw45_angles against
+out/eval_s17_yaw45_best): centred MVE 85.7 / 75.0 → 78.4 / 64.6 mm (14 of 20 items better, latent
+kept on 6), mean IoU 0.890 both, pelvis yaw error 14.0° → 12.4° (``benchmarks/body_error.py``).
 
 Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks

@@ -90,7 +90,11 @@ grid sign equal to the dense grid's on the shipped SDFs); IoU body / upper / low
 0.93 (session 14's code 0.80 / 0.84 / 0.92 in the same runs). The ghost-free session-4 SDFs give smaller shells, the likely reason for the faster
 extractions. Session 5 adds the latent search, 3.1–3.3 s, whose marching cubes and renders
 are in those rows too. Session 6's surface tracking evaluates f at every garment vertex in the
-forward pass: SDF 0.4 → 2.4 s.)
+forward pass: SDF 0.4 → 2.4 s. Session 17 runs the body stage twice without an initial pose
+(``pose_space='best'``): 3 fits interleaved with 3 of session 16's code (commit 234aafb, a
+worktree) took 61.1 / 43.6 / 50.8 s against 46.3 / 43.3 / 37.8 s, median 50.8 against 43.3 s;
+the body stage 15.6 / 11.2 / 12.3 s against 7.1 / 5.8 / 6.5 s; IoU mean 0.883 / 0.883 / 0.891
+against 0.862 / 0.868 / 0.859.)
 
 What did it, largest first: torch on one thread while fitting (``torch_threads``; two
 OpenMP threads beside drjit's pool made a garment iteration 4× slower); the garment SDF
