@@ -1016,8 +1016,8 @@ class Fitter:
 
     @torch.no_grad()
     def _limb_flips(self, it: int) -> list[str]:
-        """:meth:`try_limb_flips` on the axis-angle pose; with a latent pose, the flipped pose is
-        then split into (z, δ) exactly (:meth:`PosePrior.split`), δ kept when it is frozen."""
+        """:meth:`try_limb_flips` on the axis-angle pose; with a latent pose, a flipped pose is
+        then split into (z, δ) exactly (:meth:`PosePrior.split`)."""
         lat = self._latent
         if lat is None:
             return self.try_limb_flips(it)
@@ -1138,7 +1138,7 @@ class Fitter:
                 self.lift_limbs()
             if stage == "garments" and c.latent_search:
                 self.choose_latents()
-            if stage == "body" and n > 0 and self.pose_prior is not None and self._pose_space() != "angles":
+            if stage == "body" and n > 0 and self._pose_space() != "angles":
                 if self._pose_space() == "best":
                     self._body_stage_both(n, it_global, iters)
                 else:
@@ -1200,13 +1200,16 @@ class Fitter:
         """Adam iterations :meth:`run` takes (``pose_space='best'`` runs the body stage twice)."""
         c = self.config
         iters = c.stage_iters(bool(self.garments))
-        both = self._pose_space() == "best" and self.pose_prior is not None and iters[1] > 0
+        both = self._pose_space() == "best" and iters[1] > 0
         return sum(iters) + (iters[1] if both else 0)
 
     def _pose_space(self) -> str:
-        """``config.pose_space``; ``best`` with an initial pose (``--body-init``) is ``angles``."""
+        """``config.pose_space``, but ``angles`` without a pose prior, and ``best`` with an
+        initial pose (``--body-init``) is ``angles``."""
         c = self.config
-        return "angles" if c.pose_space == "best" and (self._init or {}).get("pose") is not None else c.pose_space
+        if self.pose_prior is None or (c.pose_space == "best" and (self._init or {}).get("pose") is not None):
+            return "angles"
+        return c.pose_space
 
     @torch.no_grad()
     def data_score(self, it: int) -> float:
