@@ -7,6 +7,12 @@ The folders must come from the same ``--n`` / ``--seed`` (same items, same pertu
 ``--set`` overrides (see each folder's settings.json) are what is being compared. Run-to-run
 noise of one fit is ±0.01–0.05 IoU (drjit's scatter-add order), so read the means and the win
 counts, not single items.
+
+The last line per variant keeps, item by item, the fit (A's or B's) with the lower final total
+loss (``report.json`` ``final_losses``) and gives its mean centred MVE: what choosing between the
+two settings per image by the loss alone would reach. Session 17: angles against latent
+(out/eval_s17_angles, out/eval_s17_latent, ours_no_init) 72.0 mm; angles against a second angles
+run 85.7 mm.
 """
 from __future__ import annotations
 
@@ -32,6 +38,13 @@ def load_items(folder: Path) -> dict[str, dict]:
         if f.is_file():
             out[d.name] = json.loads(f.read_text())
     return out
+
+
+def final_loss(folder: Path, item: str, variant: str) -> float | None:
+    f = folder / "items" / item / f"fit_{variant}" / "report.json"
+    if not f.is_file():
+        return None
+    return json.loads(f.read_text()).get("final_losses", {}).get("total")
 
 
 def main() -> int:
@@ -74,6 +87,14 @@ def main() -> int:
                 wins = sum(1 for x, y in pairs if sign * (y - x) > 0)
                 cells.append(f"{m} {ma:.3f} → {mb:.3f} (B better on {wins}/{len(pairs)})")
             print(f"- {garment or 'all'} ({len(keys)}): " + "; ".join(cells))
+        picked = []
+        for k in common:
+            la, lb = final_loss(Path(args.a), k, variant), final_loss(Path(args.b), k, variant)
+            ma, mb = a[k][variant].get("mve_centred_mm"), b[k][variant].get("mve_centred_mm")
+            if None not in (la, lb, ma, mb):
+                picked.append(ma if la <= lb else mb)
+        if picked:
+            print(f"- lower final loss kept per item ({len(picked)}): centred MVE mm {statistics.mean(picked):.3f}")
     return 0
 
 

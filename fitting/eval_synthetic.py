@@ -168,7 +168,8 @@ out/eval_s17_latent, out/eval_s17_best):
 | ours (perturbed start), angles | 48.9 / 45.2 | 0.914, 0.905 | out/eval_s17_ours_angles; centred CD 12.74, 15.05 |
 | ours, best | 51.0 | 0.916, 0.903 | out/eval_s17_ours_best: latent kept on 1 of 20 items, 30 → 59 mm there |
 
-The two spaces fail on different items (latent: 152 → 25 mm on item 012, 39 → 125 mm on item 007),
+(The "lower final loss kept per item" figures are the last line of ``benchmarks/compare_eval.py``
+for the two folders.) The two spaces fail on different items (latent: 152 → 25 mm on item 012, 39 → 125 mm on item 007),
 while two runs of the same space differ little: the gain of ``best`` comes from the second basin,
 not from a restart. Its choice after the body stage is worse than the end-of-fit one (72.0 mm):
 the latent branch's data terms lag at that point (item 012's latent branch, 25 mm in the end, scored

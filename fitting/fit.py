@@ -339,7 +339,8 @@ class FitConfig:
             ``dig eval-synthetic --n 20 --variants ours_no_init`` (session 17) each space alone
             gave a centred body MVE of 86.8 (angles) and 88.9 mm (latent), but they fail on
             different items (latent: 152 → 25 mm on one, 39 → 125 on another), and keeping per
-            item the fit with the lower final loss gave 72.0 mm; ``best`` gave 78.7 mm. From the
+            item the fit with the lower final loss gave 72.0 mm (``benchmarks/compare_eval.py
+            out/eval_s17_angles out/eval_s17_latent``, its last line); ``best`` gave 78.7 mm. From the
             perturbed starts (``--variants ours``) the latent branch won on 1 of 20 items (and
             was worse there), so an initial pose keeps to angles. Without a pose prior:
             ``angles``. (Default: best)
