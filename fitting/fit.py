@@ -149,6 +149,7 @@ scaling fx, fy (occlusion is unaffected: depth does not change).
 """
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import time
@@ -405,6 +406,7 @@ class FitConfig:
     w_pose_latent: float = 0.006
     w_pose_residual: float = 0.02
     lr_pose_latent: float = 0.05
+    best_probe_iters: int = 20
 
     def __post_init__(self):
         if self.global_keypoints not in ("auto", "torso", "all"):
@@ -615,11 +617,7 @@ class Fitter:
         self.fit_meshing = _meshing(min(config.fit_mc_resolution or config.mc_resolution, config.mc_resolution))
         self._body_query = None
         self._smplicit = None  # garment_loss='smplicit': {garment: SmplicitTargets}, built on first use
-        self._collider = None
-        if config.collision_margin > 0:
-            from dig_models.collision import BodyCollider
-
-            self._collider = BodyCollider(body.faces, config.collision_margin)
+        self._collider = self._make_collider()
         self.history: list[dict[str, float]] = []
         self.seconds: dict[str, float] = {}
         self.latent_scores: dict[str, list[float]] = {}
@@ -646,6 +644,14 @@ class Fitter:
         self._latent: LatentPose | None = None  # pose_space='latent', from the body stage on
         self.pose_space_scores: dict[str, float] = {}  # pose_space='best': each branch's data terms
         self.pose_space_chosen = ""
+        self.pose_space_probe = 0  # pose_space='best': garment iterations each branch ran before the choice
+
+    def _make_collider(self):
+        if self.config.collision_margin <= 0:
+            return None
+        from dig_models.collision import BodyCollider
+
+        return BodyCollider(self.body.faces, self.config.collision_margin)
 
     def _level(self, w: int, h: int, spp: int, device: str):
         """(camera, renderer, target) at w × h pixels; the full-resolution target is area-averaged."""
@@ -1131,52 +1137,64 @@ class Fitter:
             g.z.requires_grad_(True)
         it_global = 0
         iters = c.stage_iters(bool(self.garments))
+        probe = None  # pose_space='best' with a probe: (the chosen branch's optimizer, its garment iterations)
         for stage, n in zip(STAGES, iters):
             if stage == "garments" and not self.garments:
                 continue
             t_stage = time.perf_counter()
             if stage == "body" and c.lift_limbs and self._kp_names and (self._init or {}).get("pose") is None:
                 self.lift_limbs()
-            if stage == "garments" and c.latent_search:
+            if stage == "garments" and c.latent_search and probe is None:
                 self.choose_latents()
             if stage == "body" and n > 0 and self._pose_space() != "angles":
                 if self._pose_space() == "best":
-                    self._body_stage_both(n, it_global, iters)
+                    probe = self._both_branches(iters, it_global)
                 else:
                     self.start_latent_pose()
                     self._run_stage(stage, n, it_global, iters)
+            elif stage == "garments" and probe is not None:
+                self._run_stage(stage, n, it_global, iters, start=probe[1], opt=probe[0])
             else:
                 self._run_stage(stage, n, it_global, iters)
             it_global += n
-            self.seconds[stage] = time.perf_counter() - t_stage
+            # the probe's garment iterations (run inside the body stage) count as garment time
+            self.seconds[stage] = (time.perf_counter() - t_stage + self.seconds.get(stage, 0.0)
+                                   - (self.seconds.get("garments", 0.0) if stage == "body" else 0.0))
         self._level_now = (self.renderer, self.target)
         self.sync_pose()
         self._latent = None
         return self._result()
 
-    def _run_stage(self, stage: str, n: int, it_global: int, iters: list[int]) -> None:
-        """``n`` Adam iterations of ``stage``; ``it_global``: the first one's number (render seeds)."""
+    def _run_stage(self, stage: str, n: int, it_global: int, iters: list[int], start: int = 0,
+                   stop: int | None = None, opt: torch.optim.Optimizer | None = None) -> torch.optim.Optimizer:
+        """Iterations ``start`` .. ``stop`` (default ``n``) of the ``n`` Adam iterations of ``stage``;
+        ``it_global``: iteration 0's number (render seeds); ``opt``: the optimizer that ran the
+        iterations before ``start`` (``pose_space='best'``'s probe). Returns the optimizer."""
         c = self.config
-        opt = self._optimizer(stage)
-        base_lrs = [grp["lr"] for grp in opt.param_groups]
-        for i in range(n):
+        if opt is None:
+            opt = self._optimizer(stage)
+            for grp in opt.param_groups:
+                grp["base_lr"] = grp["lr"]  # the step-size decay's reference
+        for i in range(start, n if stop is None else stop):
+            it = it_global + i
             self._kp_sigma = _keypoint_sigma_schedule(c, stage, i, *iters[:2])
-            if stage == "body" and c.limb_flip_at > 0 and i == int(c.limb_flip_at * n) and self._limb_flips(it_global):
+            if stage == "body" and c.limb_flip_at > 0 and i == int(c.limb_flip_at * n) and self._limb_flips(it):
                 for t in [self.params.pose] + (self._latent.tensors() if self._latent else []):
                     opt.state.pop(t, None)  # Adam's moments belong to the other branch
             final = {"garments": c.garment_lr_final, "body": c.body_lr_final}.get(stage, 1.0)
             if final != 1.0:
-                for grp, lr in zip(opt.param_groups, base_lrs):
-                    grp["lr"] = lr * cosine_factor(i, n, final)
+                for grp in opt.param_groups:
+                    grp["lr"] = grp["base_lr"] * cosine_factor(i, n, final)
             if stage == "garments" and c.garment_loss == "smplicit":
                 total, terms = self.smplicit_loss()
             else:
                 if stage == "garments":
                     self._level_now = self.fine_level if i >= n - c.fine_iters else self.garment_level
-                    if i % c.reextract_every == 0:
+                    # on resuming, the meshes are the other branch's
+                    if i % c.reextract_every == 0 or (i == start > 0):
                         for g in self.garments.values():
                             self._extract(g)
-                out, posed, masks = self.render_all(stage, it_global)
+                out, posed, masks = self.render_all(stage, it)
                 total, terms = self.loss(stage, out, masks, posed)
             opt.zero_grad()
             t = time.perf_counter()
@@ -1191,18 +1209,18 @@ class Fitter:
                 if prm.grad is not None:
                     torch.nan_to_num_(prm.grad, nan=0.0, posinf=0.0, neginf=0.0)
             opt.step()
-            terms.update(stage=STAGES.index(stage), iteration=it_global, total=float(total.detach()))
+            terms.update(stage=STAGES.index(stage), iteration=it, total=float(total.detach()))
             self.history.append(terms)
             if self.progress is not None:
                 self.progress(stage, i, n, terms)
-            it_global += 1
+        return opt
 
     def total_iterations(self) -> int:
-        """Adam iterations :meth:`run` takes (``pose_space='best'`` runs the body stage twice)."""
-        c = self.config
-        iters = c.stage_iters(bool(self.garments))
+        """Adam iterations :meth:`run` takes (``pose_space='best'`` runs the body stage, and the
+        probe's garment iterations, twice)."""
+        iters = self.config.stage_iters(bool(self.garments))
         both = self._pose_space() == "best" and iters[1] > 0
-        return sum(iters) + (iters[1] if both else 0)
+        return sum(iters) + (iters[1] + self._probe_iters(iters) if both else 0)
 
     def _pose_space(self) -> str:
         """``config.pose_space``, but ``angles`` without a pose prior, and ``best`` with an
@@ -1212,50 +1230,103 @@ class Fitter:
             return "angles"
         return c.pose_space
 
+    def _probe_iters(self, iters: list[int]) -> int:
+        """Garment iterations each branch of ``pose_space='best'`` runs before the choice."""
+        c = self.config
+        if not self.garments or c.garment_loss != "iou":
+            return 0
+        return max(0, min(c.best_probe_iters, iters[2]))
+
     @torch.no_grad()
-    def data_score(self, it: int) -> float:
-        """The body stage's data terms (silhouette, keypoints) of the current body, one render
-        with seed ``it``: what :meth:`_body_stage_both` compares (each branch has its own prior)."""
-        out, posed, masks = self.render_all("body", it)
-        _, terms = self.loss("body", out, masks, posed)
+    def data_score(self, stage: str, it: int) -> float:
+        """The data terms (silhouette, keypoints, and in the ``garments`` stage the per-class
+        soft IoU) of ``stage``'s loss for the current body and garments, one render with seed
+        ``it`` (the garment stage's resolution): what :meth:`_both_branches` compares (each
+        branch has its own prior)."""
+        if stage == "garments":
+            self._level_now = self.garment_level
+        out, posed, masks = self.render_all(stage, it)
+        _, terms = self.loss(stage, out, masks, posed)
         return sum(v for k, v in terms.items() if k in ("silhouette", "keypoints", "iou"))
 
-    def _snapshot(self) -> dict:
+    def _snapshot(self, opt: torch.optim.Optimizer | None = None) -> dict:
         p = self.params
         lat = self._latent
         return {"params": [t.detach().clone() for t in (p.betas, p.pose, p.transl, p.log_focal)],
                 "latent": None if lat is None else [t.detach().clone() for t in lat.tensors()],
-                "limb_flips": list(self.limb_flips)}
+                "limb_flips": list(self.limb_flips),
+                # the skinning cache too: reusing the other branch's evaluations would make a
+                # branch differ from its space run alone (the cache is replaced, never mutated)
+                "garments": {k: (g.z.detach().clone(), None if g.z_prior is None else g.z_prior.clone(),
+                                 g.cache, g.evaluated_points) for k, g in self.garments.items()},
+                "latent_search": (dict(self.latent_scores), dict(self.latent_candidate_names)),
+                "optimizer": None if opt is None else copy.deepcopy(opt.state_dict()),
+                # the collider's BVH is refitted in place pose after pose, and a refitted one
+                # pushes slightly differently from a fresh one: each branch keeps its own
+                "collider": self._collider}
 
     @torch.no_grad()
-    def _restore(self, snap: dict) -> None:
+    def _restore(self, snap: dict) -> torch.optim.Optimizer | None:
+        """Set the fit's state to ``snap``; returns the snapshot's garment-stage optimizer, if any."""
         p = self.params
         for t, v in zip((p.betas, p.pose, p.transl, p.log_focal), snap["params"]):
             t.copy_(v)
         self._latent = None if snap["latent"] is None else LatentPose(
             *(v.clone().requires_grad_(True) for v in snap["latent"]))
         self.limb_flips = list(snap["limb_flips"])
+        for k, (z, z_prior, cache, evaluated) in snap["garments"].items():
+            g = self.garments[k]
+            g.z.copy_(z)
+            g.z_prior = None if z_prior is None else z_prior.clone()
+            g.cache, g.evaluated_points = cache, evaluated
+        self.latent_scores, self.latent_candidate_names = (dict(d) for d in snap["latent_search"])
+        self._collider = snap["collider"]
+        if snap["optimizer"] is None:
+            return None
+        opt = self._optimizer("garments")
+        opt.load_state_dict(snap["optimizer"])
+        return opt
 
-    def _body_stage_both(self, n: int, it_global: int, iters: list[int]) -> None:
+    def _both_branches(self, iters: list[int], it_global: int) -> tuple[torch.optim.Optimizer, int] | None:
         """``pose_space='best'``: the body stage from the same start in angles and in the latent
-        space; the branch whose final body has the lower :meth:`data_score` goes on."""
+        space, each followed by ``best_probe_iters`` iterations of the garment stage (its latent
+        search first); the branch with the lower :meth:`data_score` at that point goes on.
+        Returns (its garment-stage optimizer, the garment iterations it has run), or None
+        without a probe (the choice is made on the body alone)."""
+        c = self.config
+        n_body, n_garments = iters[1], iters[2]
+        probe = self._probe_iters(iters)
         start = self._snapshot()
         branches = {}
+        self.seconds["garments"] = 0.0
         for space in ("angles", "latent"):
             self._restore(start)
+            self._collider = self._make_collider()
             if space == "latent":
                 self.start_latent_pose()
             h0 = len(self.history)
-            self._run_stage("body", n, it_global, iters)
-            score = self.data_score(it_global + n)
-            branches[space] = (score, self._snapshot(), self.history[h0:])
+            self._run_stage("body", n_body, it_global, iters)
+            opt = None
+            if probe:
+                t = time.perf_counter()
+                if c.latent_search:
+                    self.choose_latents()
+                opt = self._run_stage("garments", n_garments, it_global + n_body, iters, stop=probe)
+                score = self.data_score("garments", it_global + n_body + probe)
+                self.seconds["garments"] += time.perf_counter() - t
+            else:
+                score = self.data_score("body", it_global + n_body)
+            branches[space] = (score, self._snapshot(opt), self.history[h0:])
             del self.history[h0:]
-            logger.info("body stage in %s: data terms %.4f", space, score)
+            logger.info("%s in %s: data terms %.4f", "body stage" + (f" + {probe} garment iterations" if probe else ""),
+                        space, score)
         best = min(branches, key=lambda k: branches[k][0])
-        self._restore(branches[best][1])
+        opt = self._restore(branches[best][1])
         self.history.extend(branches[best][2])
         self.pose_space_scores = {k: v[0] for k, v in branches.items()}
         self.pose_space_chosen = best
+        self.pose_space_probe = probe
+        return (opt, probe) if probe else None
 
     @torch.no_grad()
     def _result(self) -> FitResult:
@@ -1289,7 +1360,8 @@ class Fitter:
                               "candidates": self.latent_candidate_names[k]} for k, v in self.latent_scores.items()},
                          list(self.limb_flips),
                          {"chosen": self.pose_space_chosen or self._pose_space(),
-                          **({"data_terms": self.pose_space_scores} if self.pose_space_scores else {})})
+                          **({"data_terms": self.pose_space_scores, "probe_garment_iterations": self.pose_space_probe}
+                             if self.pose_space_scores else {})})
 
 
 def _keypoint_sigma_schedule(c: "FitConfig", stage: str, i: int, n_global: int, n_body: int) -> float:

@@ -91,11 +91,12 @@ def test_recovers_global_translation_and_rotation(anny_body):
     assert res.iou["body"] > 0.8
 
 
-def test_tiny_end_to_end_fit_writes_everything(tmp_path, anny_body, tiny_weights):
-    from fitting.fit_command import read_inputs, run_fit
+def tiny_upper_inputs(tmp_path, body):
+    """A 64² label map (simple labels) of an upright body with an "upper garment" patch, and its camera."""
+    from fitting.fit_command import read_inputs
 
     pose, transl = upright()
-    target = body_render(anny_body, pose, transl)
+    target = body_render(body, pose, transl)
     lab = np.zeros((64, 64), np.uint8)
     lab[target[..., 0].numpy() > 0.5] = 1
     lab[24:40, 26:38] = 2  # an "upper garment" patch over the torso
@@ -103,7 +104,13 @@ def test_tiny_end_to_end_fit_writes_everything(tmp_path, anny_body, tiny_weights
     Image.fromarray(lab).save(seg)
     cam = tmp_path / "camera.json"
     cam.write_text(json.dumps(CAM.to_dict()))
-    inputs = read_inputs(str(seg), "simple", camera=str(cam))
+    return read_inputs(str(seg), "simple", camera=str(cam))
+
+
+def test_tiny_end_to_end_fit_writes_everything(tmp_path, anny_body, tiny_weights):
+    from fitting.fit_command import run_fit
+
+    inputs = tiny_upper_inputs(tmp_path, anny_body)
     assert inputs.garments == ["upper"]
     out = tmp_path / "out"
     cfg = FitConfig(iters=14, resolution=64, mc_resolution=33, reextract_every=3)
@@ -588,3 +595,43 @@ def test_best_pose_space_keeps_the_better_branch(anny_body):
     alone = g.run()
     assert torch.allclose(pose_to_rotmat(alone.body.pose), pose_to_rotmat(res.body.pose), atol=2e-3)
     assert alone.pose_space == {"chosen": chosen}
+
+
+@pytest.fixture
+def one_drjit_thread():
+    """drjit's scatter-adds on one thread: the same fit twice gives the same numbers (with the
+    default pool, the order of the renders' float additions varies)."""
+    import drjit as dr
+
+    n = dr.thread_count()
+    dr.set_thread_count(1)
+    yield
+    dr.set_thread_count(n)
+
+
+@pytest.mark.parametrize("winner", ["angles", "latent"])
+def test_best_probe_resumes_the_chosen_branch(tmp_path, anny_body, tiny_weights, one_drjit_thread, monkeypatch,
+                                              winner):
+    """pose_space='best' with a garment: each branch runs its latent search and
+    ``best_probe_iters`` garment iterations before the choice, and the chosen one resumes
+    with its own Adam moments, step-size schedule, skinning cache and collider: the fit
+    equals that space run alone, whichever branch wins."""
+    from fitting.fit_command import run_fit
+
+    score = Fitter.data_score
+    loser = "latent" if winner == "angles" else "angles"
+    monkeypatch.setattr(Fitter, "data_score", lambda self, stage, it: score(self, stage, it) + (
+        10.0 if (self._latent is not None) == (loser == "latent") else 0.0))
+    inputs = tiny_upper_inputs(tmp_path, anny_body)
+    cfg = FitConfig(iters=14, resolution=64, mc_resolution=33, reextract_every=3, best_probe_iters=3)
+    res = run_fit(inputs, str(tmp_path / "best"), cfg, weights=str(tiny_weights), show_progress=False)
+    ps = res.pose_space
+    assert ps["chosen"] == winner and ps["probe_garment_iterations"] == 3 and ps["data_terms"][loser] > 10.0
+    assert [h["iteration"] for h in res.history] == list(range(14))  # the chosen branch's iterations only
+    assert len([h for h in res.history if h["stage"] == 2]) == 6
+    alone = run_fit(inputs, str(tmp_path / "alone"), replace(cfg, pose_space=winner),
+                    weights=str(tiny_weights), show_progress=False)
+    assert alone.pose_space == {"chosen": winner}
+    assert [h["total"] for h in res.history] == [h["total"] for h in alone.history]
+    assert torch.equal(res.garments["upper"].z, alone.garments["upper"].z)
+    assert torch.equal(res.body.pose, alone.body.pose) and torch.equal(res.body.betas, alone.body.betas)
