@@ -11,7 +11,7 @@ Stages (measured on the shipped example, see benchmarks/fit.py):
 | stage | optimises | why |
 |---|---|---|
 | ``global`` | t, θ_0, s | place the person before articulating: the silhouette IoU is flat otherwise; without ``--body-init`` the keypoint term uses the trunk's keypoints only (``global_keypoints``) |
-| ``body`` | + θ, β | articulate and shape the body against the person silhouette and body mask; without ``--body-init`` the limbs first jump onto their keypoints (``lift_limbs``), and at 30 % of the stage each limb's depth-mirrored alternatives are tried (``limb_flip_at``; :mod:`fitting.limbs`); with ``pose_space='best'`` the stage runs twice, on θ and on θ = decode(z) ∘ δ, and the branch that fits the data better goes on |
+| ``body`` | + θ, β | articulate and shape the body against the person silhouette and body mask; without ``--body-init`` the limbs first jump onto their keypoints (``lift_limbs``), and at 30 % of the stage each limb's depth-mirrored alternatives are tried (``limb_flip_at``; :mod:`fitting.limbs`); with ``pose_space='best'`` the stage runs twice, on θ and on θ = decode(z) ∘ δ, each followed by the first 20 garment iterations (``best_probe_iters``), and the branch that fits the data better then goes on |
 | ``garments`` | + z | garments, with body and garments jointly (occlusions are real) |
 
 Keypoints (OpenPose BODY_25): the 14 that have a joint of the rig (neck, shoulders, elbows,
@@ -334,21 +334,34 @@ class FitConfig:
             z moves (the pose stays a decoded one), then δ is freed; the prior term is
             ``w_pose_latent`` ‖z‖² + ``w_pose_residual`` Σ‖R(δ_j) − I‖². Limb flips re-split the
             flipped pose into (z, δ) exactly. ``best``: the ``body`` stage runs in both from the
-            same start and the branch with the lower data terms (silhouette + keypoints, one
-            render, :meth:`Fitter.data_score`) goes on (+1 body stage, ~6 s per fit); with an
-            initial pose (``--body-init``) ``best`` is ``angles``. Why: on
-            ``dig eval-synthetic --n 20 --variants ours_no_init`` (session 17) each space alone
-            gave a centred body MVE of 86.8 (angles) and 88.9 mm (latent), but they fail on
-            different items (latent: 152 → 25 mm on one, 39 → 125 on another), and keeping per
-            item the fit with the lower final loss gave 72.0 mm (``benchmarks/compare_eval.py
-            out/eval_s17_angles out/eval_s17_latent``, its last line); ``best`` gave 78.7 mm. From the
-            perturbed starts (``--variants ours``) the latent branch won on 1 of 20 items (and
-            was worse there), so an initial pose keeps to angles. Without a pose prior:
-            ``angles``. (Default: best)
+            same start, each followed by its latent search and the first ``best_probe_iters``
+            iterations of the ``garments`` stage; the branch with the lower data terms then
+            (per-class soft IoU + person silhouette + keypoints, one render,
+            :meth:`Fitter.data_score`) resumes where it stopped, with its own Adam moments,
+            skinning cache and collider, so the fit is that space's fit alone (bit for bit on
+            one drjit thread; tests: either winner). Cost: one more body stage and ``best_probe_iters`` garment
+            iterations. With an initial pose (``--body-init``) ``best`` is ``angles``; without
+            a pose prior, ``angles``. Why: on ``dig eval-synthetic --n 20 --variants
+            ours_no_init`` (session 17) each space alone gave a centred body MVE of 86.8
+            (angles) and 88.9 mm (latent), but they fail on different items (latent: 152 → 25
+            mm on one, 39 → 125 on another); keeping per item the fit with the lower final loss
+            gave 72.0 mm (``benchmarks/compare_eval.py out/eval_s17_angles
+            out/eval_s17_latent``, its last line). Choosing after the body stage alone (session
+            17, the data terms of the body without garments) gave 78.7 mm: the latent branch's
+            body lagged there and caught up in the garment stage. Session 18, the same items:
+            choosing after 10 / 20 / all 68 garment iterations gave 83.2 / 72.0 / 71.4 mm
+            (``out/eval_s18_probe10``, ``_probe20``, ``_probe68``); people turned by up to ±36°
+            (``--max-yaw 45``) 85.7 (angles) → 78.4 (session 17's choice) → 75.4 mm. From the
+            perturbed starts (``--variants ours``) the angles branch won on 19 of 20 items
+            (session 17), so an initial pose keeps to angles. (Default: best)
         latent_pose_fraction: share of the ``body`` stage in which δ stays 0. (Default: 0.5)
         w_pose_latent / w_pose_residual: weights of ‖z‖² and of the residual's cost.
             (Default: 0.006 / 0.02)
         lr_pose_latent: Adam step size of z. (Default: 0.05)
+        best_probe_iters: garment-stage iterations each branch of ``pose_space='best'`` runs
+            before the choice; 0: choose on the body stage alone (the body's silhouette and
+            keypoints, session 17's rule). Without garments (or with ``garment_loss='smplicit'``)
+            the choice is made on the body stage. (Default: 20)
     """
 
     iters: int = 150

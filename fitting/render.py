@@ -198,6 +198,7 @@ class MaskRenderer:
         self._params = mi.traverse(self._scene)
         self._slots, self._front = front + back, front
         self._slot_topology = ["unset"] * self._slots  # forces the first write of every slot
+        self._slot_colour = [None] * self._slots  # the emitter radiance last written per slot
         logger.debug("mask scene built with %d front and %d back mesh slots", front, back)
 
     # --------------------------------------------------------------- wrapped
@@ -235,7 +236,10 @@ class MaskRenderer:
                     c = labels[k] - 3 * p if labels[k] >= 0 else -1
                     if 0 <= c < 3:
                         colour[c] = 1.0
-                    params[f"mesh_{k}.emitter.radiance.value"] = mi.Color3f(*colour)
+                    # an emitter written is an emitter the scene refreshes: only on a change
+                    if renderer._slot_colour[k] != colour:
+                        params[f"mesh_{k}.emitter.radiance.value"] = mi.Color3f(*colour)
+                        renderer._slot_colour[k] = colour
                 params.update()
                 images.append(mi.render(renderer._scene, params, spp=spp, spp_grad=spp_grad,
                                         seed=seed + 2 * p, seed_grad=seed + 2 * p + 1))
