@@ -94,7 +94,11 @@ forward pass: SDF 0.4 → 2.4 s. Session 17 runs the body stage twice without an
 (``pose_space='best'``): 3 fits interleaved with 3 of session 16's code (commit 234aafb, a
 worktree) took 61.1 / 43.6 / 50.8 s against 46.3 / 43.3 / 37.8 s, median 50.8 against 43.3 s;
 the body stage 15.6 / 11.2 / 12.3 s against 7.1 / 5.8 / 6.5 s; IoU mean 0.883 / 0.883 / 0.891
-against 0.862 / 0.868 / 0.859.)
+against 0.862 / 0.868 / 0.859. Session 18 adds each branch's latent search and first 20 garment
+iterations (``best_probe_iters``): 3 fits interleaved with 3 of session 17's code (commit 2c445ee)
+took 58.9 / 56.9 / 58.8 s against 48.9 / 52.4 / 43.4 s, median 58.8 against 48.9 s; the garment
+stage (the probes included) 36.4 / 36.5 / 37.7 s against 26.8 / 31.4 / 24.8 s; IoU mean 0.869 /
+0.885 / 0.892 against 0.877 / 0.888 / 0.882.)
 
 What did it, largest first: torch on one thread while fitting (``torch_threads``; two
 OpenMP threads beside drjit's pool made a garment iteration 4× slower); the garment SDF
