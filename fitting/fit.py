@@ -662,6 +662,7 @@ class Fitter:
         self.pose_space_scores: dict[str, float] = {}  # pose_space='best': each branch's data terms
         self.pose_space_chosen = ""
         self.pose_space_probe = 0  # pose_space='best': garment iterations each branch ran before the choice
+        self._probe_seconds = 0.0  # ... and their seconds, both branches
 
     def _make_collider(self):
         if self.config.collision_margin <= 0:
@@ -1174,9 +1175,9 @@ class Fitter:
             else:
                 self._run_stage(stage, n, it_global, iters)
             it_global += n
-            # the probe's garment iterations (run inside the body stage) count as garment time
-            self.seconds[stage] = (time.perf_counter() - t_stage + self.seconds.get(stage, 0.0)
-                                   - (self.seconds.get("garments", 0.0) if stage == "body" else 0.0))
+            # the probes' garment iterations (run inside the body stage) count as garment time
+            moved = {"body": -self._probe_seconds, "garments": self._probe_seconds}.get(stage, 0.0)
+            self.seconds[stage] = time.perf_counter() - t_stage + moved
         self._level_now = (self.renderer, self.target)
         self.sync_pose()
         self._latent = None
@@ -1315,7 +1316,6 @@ class Fitter:
         probe = self._probe_iters(iters)
         start = self._snapshot()
         branches = {}
-        self.seconds["garments"] = 0.0
         for space in ("angles", "latent"):
             self._restore(start)
             self._collider = self._make_collider()
@@ -1330,7 +1330,7 @@ class Fitter:
                     self.choose_latents()
                 opt = self._run_stage("garments", n_garments, it_global + n_body, iters, stop=probe)
                 score = self.data_score("garments", it_global + n_body + probe)
-                self.seconds["garments"] += time.perf_counter() - t
+                self._probe_seconds += time.perf_counter() - t
             else:
                 score = self.data_score("body", it_global + n_body)
             branches[space] = (score, self._snapshot(opt), self.history[h0:])

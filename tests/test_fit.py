@@ -562,11 +562,22 @@ def test_latent_pose_space(anny_body):
         FitConfig(pose_space="quaternions")
 
 
-def test_best_pose_space_keeps_the_better_branch(anny_body):
+@pytest.fixture
+def one_drjit_thread():
+    """drjit's scatter-adds on one thread: the same fit twice gives the same numbers (with the
+    default pool, the order of the renders' float additions varies)."""
+    import drjit as dr
+
+    n = dr.thread_count()
+    dr.set_thread_count(1)
+    yield
+    dr.set_thread_count(n)
+
+
+def test_best_pose_space_keeps_the_better_branch(anny_body, one_drjit_thread):
     """pose_space='best' runs the body stage in angles and in the latent space from the same
     start and goes on with the branch of lower data terms; the history holds that branch only.
     With an initial pose it is angles alone."""
-    from dig_models.body.lbs import pose_to_rotmat
     from dig_models.pose_prior import load_pose_prior
 
     prior = load_pose_prior("cmu_mb")
@@ -593,20 +604,8 @@ def test_best_pose_space_keeps_the_better_branch(anny_body):
     # rerun the chosen space alone: the same start and seeds give the same final body
     g = Fitter(anny_body, {}, target, CAM, replace(cfg, pose_space=chosen), pose_prior=prior, init=init)
     alone = g.run()
-    assert torch.allclose(pose_to_rotmat(alone.body.pose), pose_to_rotmat(res.body.pose), atol=2e-3)
+    assert torch.equal(alone.body.pose, res.body.pose)
     assert alone.pose_space == {"chosen": chosen}
-
-
-@pytest.fixture
-def one_drjit_thread():
-    """drjit's scatter-adds on one thread: the same fit twice gives the same numbers (with the
-    default pool, the order of the renders' float additions varies)."""
-    import drjit as dr
-
-    n = dr.thread_count()
-    dr.set_thread_count(1)
-    yield
-    dr.set_thread_count(n)
 
 
 @pytest.mark.parametrize("winner", ["angles", "latent"])
