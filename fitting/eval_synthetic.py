@@ -179,25 +179,30 @@ Turned people (``--max-yaw 45``, ours_no_init, out/eval_s17_yaw45_angles against
 out/eval_s17_yaw45_best): centred MVE 85.7 / 75.0 → 78.4 / 64.6 mm (14 of 20 items better, latent
 kept on 6), mean IoU 0.890 both, pelvis yaw error 14.0° → 12.4° (``benchmarks/body_error.py``).
 
-Session 18 (the same machine and items): ``pose_space='best'`` chooses after each branch has also
-run its garment latent search and the first ``best_probe_iters`` garment iterations, on the data
-terms of the garment stage (per-class soft IoU, person silhouette, keypoints), and the chosen
-branch resumes. ours_no_init:
+Session 18 (the same machine and items): ``FitConfig.best_probe_iters``, each branch of
+``pose_space='best'`` also running its garment latent search and first garment iterations before
+the choice, made on the garment stage's data terms (per-class soft IoU, person silhouette,
+keypoints); the chosen branch resumes. ours_no_init:
 
 | choice made after | centred MVE mean / median (mm) | mean IoU (upper, lower) | latent kept | folder |
 |---|---|---|---|---|
-| the body stage (session 17) | 78.7 / 65.9 | 0.905, 0.898 | 7 of 20 | out/eval_s17_best |
+| the body stage (the default) | 78.7 / 65.9 | 0.905, 0.898 | 7 of 20 | out/eval_s17_best |
+| … a second run | 81.6 / 71.7 | 0.906, 0.897 | | out/eval_s18_s17best2 (session 17's code) |
 | 10 garment iterations | 83.2 / 73.9 | 0.905, 0.897 | 3 of 20 | out/eval_s18_probe10 |
-| 20 garment iterations (the default) | 72.0 / 63.9 | 0.908, 0.895 | 7 of 20 | out/eval_s18_probe20 |
+| 20 garment iterations | 72.0 / 63.9 | 0.908, 0.895 | 7 of 20 | out/eval_s18_probe20 |
+| … a second and a third run | 77.5 / 71.9, 82.4 / 72.4 | 0.910, 0.896; 0.908, 0.902 | | out/eval_s18_final, out/eval_s18_final2 |
 | all 68 (the end of the fit) | 71.4 / 68.5 | 0.915, 0.904 | 15 of 20 | out/eval_s18_probe68 |
 
-With 20: centred CD 16.45 / 39.66 ×1e-4 (upper / lower; session 17's choice 21.1 / 36.5), IR 0.16 /
-0.55 %. Item 012 (latent 25 mm, angles 152 mm) is now kept in latent: after 20 garment iterations
-its data terms were 0.343 against 0.379, where its bodies alone had scored 0.166 against 0.143.
-Turned people (``--max-yaw 45``, out/eval_s18_yaw45_probe20): 75.4 / 68.2 mm against 78.4 / 64.6
-(session 17's choice) and 85.7 / 75.0 (angles). These runs predate two exactness fixes of the
-resume (each branch its own skinning cache and collider BVH), which change a fit by the run-to-run
-noise only (two runs of the same fit differ by up to 25 mm on an item, 0.5 mm in the mean).
+The first run with 20 looked like the end-of-fit choice (72.0 mm; item 012, 25 mm in latent and
+152 in angles, kept in latent), but its repeats gave 77.5 and 82.4: over the runs, 77.3 mm against
+80.2 with the choice after the body stage, better on 11 of 20 items, a paired difference of −2.9 ±
+4.4 mm (one standard error). Two runs of the same fit differ by 10 mm per item on average
+(drjit's scatter order, amplified by the optimisation), so one 20-item run cannot rank choices
+that differ by less than ~5 mm. Turned people (``--max-yaw 45``, out/eval_s18_yaw45_probe20, one
+run): 75.4 / 68.2 mm against 78.4 / 64.6 (body-stage choice) and 85.7 / 75.0 (angles). The probe
+costs ~10 s a fit, so the default stays the body-stage choice (``best_probe_iters`` 0). The
+probe20 and probe10 / probe68 runs predate two exactness fixes of the resume (each branch its own
+skinning cache and collider BVH); final and final2 include them.
 
 Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks

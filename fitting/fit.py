@@ -11,7 +11,7 @@ Stages (measured on the shipped example, see benchmarks/fit.py):
 | stage | optimises | why |
 |---|---|---|
 | ``global`` | t, θ_0, s | place the person before articulating: the silhouette IoU is flat otherwise; without ``--body-init`` the keypoint term uses the trunk's keypoints only (``global_keypoints``) |
-| ``body`` | + θ, β | articulate and shape the body against the person silhouette and body mask; without ``--body-init`` the limbs first jump onto their keypoints (``lift_limbs``), and at 30 % of the stage each limb's depth-mirrored alternatives are tried (``limb_flip_at``; :mod:`fitting.limbs`); with ``pose_space='best'`` the stage runs twice, on θ and on θ = decode(z) ∘ δ, each followed by the first 20 garment iterations (``best_probe_iters``), and the branch that fits the data better then goes on |
+| ``body`` | + θ, β | articulate and shape the body against the person silhouette and body mask; without ``--body-init`` the limbs first jump onto their keypoints (``lift_limbs``), and at 30 % of the stage each limb's depth-mirrored alternatives are tried (``limb_flip_at``; :mod:`fitting.limbs`); with ``pose_space='best'`` the stage runs twice, on θ and on θ = decode(z) ∘ δ (each followed by the first garment iterations with ``best_probe_iters``), and the branch that fits the data better goes on |
 | ``garments`` | + z | garments, with body and garments jointly (occlusions are real) |
 
 Keypoints (OpenPose BODY_25): the 14 that have a joint of the rig (neck, shoulders, elbows,
@@ -94,11 +94,14 @@ forward pass: SDF 0.4 → 2.4 s. Session 17 runs the body stage twice without an
 (``pose_space='best'``): 3 fits interleaved with 3 of session 16's code (commit 234aafb, a
 worktree) took 61.1 / 43.6 / 50.8 s against 46.3 / 43.3 / 37.8 s, median 50.8 against 43.3 s;
 the body stage 15.6 / 11.2 / 12.3 s against 7.1 / 5.8 / 6.5 s; IoU mean 0.883 / 0.883 / 0.891
-against 0.862 / 0.868 / 0.859. Session 18 adds each branch's latent search and first 20 garment
+against 0.862 / 0.868 / 0.859. Session 18 tried adding each branch's latent search and first 20 garment
 iterations (``best_probe_iters``): 3 fits interleaved with 3 of session 17's code (commit 2c445ee)
 took 58.9 / 56.9 / 58.8 s against 48.9 / 52.4 / 43.4 s, median 58.8 against 48.9 s; the garment
 stage (the probes included) 36.4 / 36.5 / 37.7 s against 26.8 / 31.4 / 24.8 s; IoU mean 0.869 /
-0.885 / 0.892 against 0.877 / 0.888 / 0.882.)
+0.885 / 0.892 against 0.877 / 0.888 / 0.882; their gain was within the noise, so the default
+stays 0. Later that session, on the same machine become faster, session 17's code and the
+default of this one took 32.0 / 32.0 / 35.2 s against 34.9 / 35.3 / 32.6 s, interleaved, the
+slower of each pair the one run first.)
 
 What did it, largest first: torch on one thread while fitting (``torch_threads``; two
 OpenMP threads beside drjit's pool made a garment iteration 4× slower); the garment SDF
@@ -338,24 +341,20 @@ class FitConfig:
             z moves (the pose stays a decoded one), then δ is freed; the prior term is
             ``w_pose_latent`` ‖z‖² + ``w_pose_residual`` Σ‖R(δ_j) − I‖². Limb flips re-split the
             flipped pose into (z, δ) exactly. ``best``: the ``body`` stage runs in both from the
-            same start, each followed by its latent search and the first ``best_probe_iters``
-            iterations of the ``garments`` stage; the branch with the lower data terms then
-            (per-class soft IoU + person silhouette + keypoints, one render,
-            :meth:`Fitter.data_score`) resumes where it stopped, with its own Adam moments,
-            skinning cache and collider, so the fit is that space's fit alone (bit for bit on
-            one drjit thread; tests: either winner). Cost: one more body stage and ``best_probe_iters`` garment
-            iterations. With an initial pose (``--body-init``) ``best`` is ``angles``; without
-            a pose prior, ``angles``. Why: on ``dig eval-synthetic --n 20 --variants
-            ours_no_init`` (session 17) each space alone gave a centred body MVE of 86.8
-            (angles) and 88.9 mm (latent), but they fail on different items (latent: 152 → 25
-            mm on one, 39 → 125 on another); keeping per item the fit with the lower final loss
-            gave 72.0 mm (``benchmarks/compare_eval.py out/eval_s17_angles
-            out/eval_s17_latent``, its last line). Choosing after the body stage alone (session
-            17, the data terms of the body without garments) gave 78.7 mm: the latent branch's
-            body lagged there and caught up in the garment stage. Session 18, the same items:
-            choosing after 10 / 20 / all 68 garment iterations gave 83.2 / 72.0 / 71.4 mm
-            (``out/eval_s18_probe10``, ``_probe20``, ``_probe68``); people turned by up to ±36°
-            (``--max-yaw 45``) 85.7 (angles) → 78.4 (session 17's choice) → 75.4 mm. From the
+            same start, each followed, with ``best_probe_iters`` > 0, by its latent search and
+            that many iterations of the ``garments`` stage; the branch with the lower data terms
+            then (silhouette + keypoints, and the per-class soft IoU after a probe; one render,
+            :meth:`Fitter.data_score`) goes on, after a probe resuming where it stopped with its
+            own Adam moments, skinning cache and collider, so the fit is that space's fit alone
+            (bit for bit on one drjit thread; tests: either winner). Cost: one more body stage
+            (and ``best_probe_iters`` garment iterations). With an initial pose
+            (``--body-init``) ``best`` is ``angles``; without a pose prior, ``angles``. Why: on
+            ``dig eval-synthetic --n 20 --variants ours_no_init`` (session 17) each space alone
+            gave a centred body MVE of 86.8 (angles) and 88.9 mm (latent), but they fail on
+            different items (latent: 152 → 25 mm on one, 39 → 125 on another); keeping per item
+            the fit with the lower final loss gave 72.0 mm (``benchmarks/compare_eval.py
+            out/eval_s17_angles out/eval_s17_latent``, its last line). ``best`` gave 78.7 and
+            81.6 mm in two runs (sessions 17, 18), angles alone 86.8 and 86.3. From the
             perturbed starts (``--variants ours``) the angles branch won on 19 of 20 items
             (session 17), so an initial pose keeps to angles. (Default: best)
         latent_pose_fraction: share of the ``body`` stage in which δ stays 0. (Default: 0.5)
@@ -363,9 +362,16 @@ class FitConfig:
             (Default: 0.006 / 0.02)
         lr_pose_latent: Adam step size of z. (Default: 0.05)
         best_probe_iters: garment-stage iterations each branch of ``pose_space='best'`` runs
-            before the choice; 0: choose on the body stage alone (the body's silhouette and
-            keypoints, session 17's rule). Without garments (or with ``garment_loss='smplicit'``)
-            the choice is made on the body stage. (Default: 20)
+            before the choice; 0: choose on the body stage (the body's silhouette and
+            keypoints). Without garments (or with ``garment_loss='smplicit'``) the choice is
+            made on the body stage. Session 18, ``dig eval-synthetic --n 20 --variants
+            ours_no_init`` (``out/eval_s18_*``): choosing after 10 / 20 / all 68 garment
+            iterations gave a centred body MVE of 83.2 / 72.0 / 71.4 mm, but two more runs with
+            20 gave 77.5 and 82.4 (mean of three 77.3 mm against 80.2 for two runs with 0; per
+            item, 20 better on 11 of 20, a paired difference of −2.9 ± 4.4 mm: within the noise,
+            as two runs of one fit differ by 10 mm per item on average). People turned by up to
+            ±36° (``--max-yaw 45``), one run each: 75.4 mm with 20, 78.4 with 0. 20 costs 20 %
+            (``benchmarks/fit.py``, interleaved: 58.8 s against 48.9 s). (Default: 0)
     """
 
     iters: int = 150
@@ -423,7 +429,7 @@ class FitConfig:
     w_pose_latent: float = 0.006
     w_pose_residual: float = 0.02
     lr_pose_latent: float = 0.05
-    best_probe_iters: int = 20
+    best_probe_iters: int = 0
 
     def __post_init__(self):
         if self.global_keypoints not in ("auto", "torso", "all"):
