@@ -442,6 +442,8 @@ class FitConfig:
             raise ValueError(f"latent_prior_centre must be 'start' or 'mean', got {self.latent_prior_centre!r}")
         if self.pose_space not in ("angles", "latent", "best"):
             raise ValueError(f"pose_space must be 'angles', 'latent' or 'best', got {self.pose_space!r}")
+        if self.best_probe_iters < 0:
+            raise ValueError(f"best_probe_iters must be >= 0, got {self.best_probe_iters}")
         if not 0.0 <= self.latent_pose_fraction <= 1.0:
             raise ValueError(f"latent_pose_fraction must lie in [0, 1], got {self.latent_pose_fraction}")
         if self.latent_search_skinning not in ("closest", "learned"):
@@ -1259,7 +1261,7 @@ class Fitter:
         c = self.config
         if not self.garments or c.garment_loss != "iou":
             return 0
-        return max(0, min(c.best_probe_iters, iters[2]))
+        return min(c.best_probe_iters, iters[2])
 
     @torch.no_grad()
     def data_score(self, stage: str, it: int) -> float:

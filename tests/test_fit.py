@@ -323,6 +323,8 @@ def test_fit_config_pose_space_flag():
     assert fit_config(pose_space="angles").pose_space == "angles"
     with pytest.raises(ValueError, match="pose_space"):
         fit_config(pose_space="euler")
+    with pytest.raises(ValueError, match="best_probe_iters"):
+        FitConfig(best_probe_iters=-1)
 
 
 def test_keypoint_sigma_schedule():
