@@ -66,6 +66,17 @@ def test_more_classes_than_rgb_and_topology_change():
         assert img[..., :3].sum().item() == 0.0
 
 
+def test_a_slot_changing_label_between_renders():
+    """The renderer writes a slot's emitter colour only when it changes: a mesh drawn as class 1,
+    then 2, then 1 again in the same slot lands in that class each time."""
+    r = MaskRenderer(CAM, num_classes=3, spp=4)
+    v, f = square(0.2, 0.6, -0.4, 0.0, 2.0)
+    for label in (1, 2, 1, 0):
+        img = r.render_target([MeshInput(v, f, label)], spp=16)
+        assert img[..., label].sum().item() == pytest.approx(400.0, rel=0.01)
+        assert img.sum().item() == pytest.approx(400.0, rel=0.01)
+
+
 def test_soft_iou_gradient_matches_finite_differences(renderer):
     """d(loss)/d(translation) of the differentiable path vs central differences."""
     v, f = disc(0.0, 0.0, 0.3, 2.0, n=128)
