@@ -372,6 +372,15 @@ class FitConfig:
             as two runs of one fit differ by 10 mm per item on average). People turned by up to
             ±36° (``--max-yaw 45``), one run each: 75.4 mm with 20, 78.4 with 0. 20 costs 20 %
             (``benchmarks/fit.py``, interleaved: 58.8 s against 48.9 s). (Default: 0)
+        deterministic: run Dr.Jit's CPU pool on one thread while fitting, so that the same
+            inputs and seed give the same fit bit for bit on a machine. With several threads
+            the render's gradients are summed by atomic scatter-adds in whatever order the
+            threads reach them; the optimisation amplifies those last-bit differences to ~10 mm
+            of body MVE per item between two runs (session 18). Cost: +15 %
+            (``benchmarks/fit.py --skinning learned``, session 19, interleaved: 48.5 s against
+            42.3 s; the renders 13.8 against 8.2 s). No effect on CUDA, whose atomics keep their
+            order free. ``dig batch`` workers on one core each are deterministic anyway.
+            (Default: False)
     """
 
     iters: int = 150
@@ -430,6 +439,7 @@ class FitConfig:
     w_pose_residual: float = 0.02
     lr_pose_latent: float = 0.05
     best_probe_iters: int = 0
+    deterministic: bool = False
 
     def __post_init__(self):
         if self.global_keypoints not in ("auto", "torso", "all"):
@@ -1143,15 +1153,25 @@ class Fitter:
         for g in self.garments.values():
             modules += [g.model.sdf] + ([g.model.skinning] if g.model.skinning is not None else [])
         frozen = [(q, q.requires_grad) for m in modules for q in m.parameters()]
+        drjit_threads = None
         try:
             if self.config.torch_threads > 0:
                 torch.set_num_threads(self.config.torch_threads)
+            if self.config.deterministic and self.renderer.info.device == "cpu":
+                import drjit as dr
+
+                drjit_threads = dr.thread_count()
+                dr.set_thread_count(1)  # scatter-adds in one order: see FitConfig.deterministic
             for q, _ in frozen:
                 q.requires_grad_(False)
             with flush_denormals(self.config.flush_denormals):
                 return self._run()
         finally:
             torch.set_num_threads(threads)
+            if drjit_threads is not None:
+                import drjit as dr
+
+                dr.set_thread_count(drjit_threads)
             for q, r in frozen:
                 q.requires_grad_(r)
 

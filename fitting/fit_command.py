@@ -61,24 +61,21 @@ def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instan
     return FitInputs(lab, photo, kp, cam, init, chosen, seg)
 
 
-def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", device: str = "auto",
-            weights: str | None = None, skinning: str = "learned", show_progress: bool = True):
-    """Fit and write the outputs; returns the :class:`fitting.fit.FitResult`."""
+def build_fitter(inputs: FitInputs, config=None, body_spec: str = "anny", device: str = "auto",
+                 weights: str | None = None, skinning: str = "learned", progress=None):
+    """The :class:`fitting.fit.Fitter` of one input, not run yet: models loaded (a missing
+    weight file fails here), the label map resized to ``config.resolution``. Returns
+    ``(fitter, render camera, input camera)``."""
     import torch
-    from tqdm import tqdm
 
     from dig_models.body import load_body_model
     from dig_models.garment_model import load_garment_model
-    from fitting.camera import Camera
     from fitting.fit import FitConfig, Fitter, default_camera, resize_labels
     from fitting.inputs import Keypoints
     from fitting.labels import one_hot
-    from fitting.report import write_outputs
 
     config = config or FitConfig()
-    t0 = time.perf_counter()
     h, w = inputs.labels.shape
-    # models first: a missing weight file fails before any work
     garment_models = {g: load_garment_model(g, weights, skinning=(skinning == "learned")) for g in inputs.garments}
     body = load_body_model(body_spec)
     pose_prior = shape_prior = None
@@ -96,15 +93,30 @@ def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", d
     if inputs.keypoints is not None:
         k = inputs.keypoints
         kp = Keypoints(k.xy * np.array([sw / w, sh / h]), k.confidence, k.joints)
+    fitter = Fitter(body, garment_models, target, cam, config, pose_prior, shape_prior, kp, inputs.body_init,
+                    optimise_focal=inputs.camera is None, device=device, progress=progress)
+    return fitter, cam, full_cam
 
+
+def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", device: str = "auto",
+            weights: str | None = None, skinning: str = "learned", show_progress: bool = True):
+    """Fit and write the outputs; returns the :class:`fitting.fit.FitResult`."""
+    from tqdm import tqdm
+
+    from fitting.camera import Camera
+    from fitting.fit import FitConfig
+    from fitting.report import write_outputs
+
+    config = config or FitConfig()
+    t0 = time.perf_counter()
+    h, w = inputs.labels.shape
     bar = tqdm(total=config.iters, desc="fit", unit="it", disable=not show_progress, leave=False)
 
     def progress(stage, i, n, terms):
         bar.set_postfix_str(f"{stage} loss {terms['total']:.3f}")
         bar.update(1)
 
-    fitter = Fitter(body, garment_models, target, cam, config, pose_prior, shape_prior, kp, inputs.body_init,
-                    optimise_focal=inputs.camera is None, device=device, progress=progress)
+    fitter, cam, full_cam = build_fitter(inputs, config, body_spec, device, weights, skinning, progress)
     bar.total = fitter.total_iterations()  # pose_space='best' runs the body stage twice
     result = fitter.run()
     bar.close()
@@ -112,15 +124,16 @@ def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", d
     s = result.camera.fx / cam.fx
     result.camera = Camera(full_cam.fx * s, full_cam.fy * s, full_cam.cx, full_cam.cy, w, h)
     result.seconds["total_s"] = time.perf_counter() - t0
-    write_outputs(out, result, body_spec, body.faces, extra_params={"labels_input": inputs.source},
-                  extra_report={"render_resolution": [sw, sh], "garments_fitted": inputs.garments,
+    write_outputs(out, result, body_spec, fitter.body.faces, extra_params={"labels_input": inputs.source},
+                  extra_report={"render_resolution": [cam.width, cam.height], "garments_fitted": inputs.garments,
                                 "skinning": skinning, "config": {k: v for k, v in vars(config).items()}},
                   photo=inputs.photo, image_size=(w, h))
     return result
 
 
 def fit_config(iters: int | None = None, resolution: int = 256, seed: int = 0,
-               collision_margin: float | None = None, latent_search: bool = True, pose_space: str | None = None):
+               collision_margin: float | None = None, latent_search: bool = True, pose_space: str | None = None,
+               deterministic: bool = False):
     """The FitConfig of the `dig fit` / `dig batch` flags (None: FitConfig's default), validated."""
     from fitting.fit import FitConfig
 
@@ -131,7 +144,8 @@ def fit_config(iters: int | None = None, resolution: int = 256, seed: int = 0,
         cfg = replace(cfg, iters=iters)
     if resolution < 16:
         raise ValueError(f"--resolution must be >= 16 pixels, got {resolution}")
-    cfg = replace(cfg, seed=seed, resolution=resolution, latent_search=bool(latent_search))
+    cfg = replace(cfg, seed=seed, resolution=resolution, latent_search=bool(latent_search),
+                  deterministic=bool(deterministic))
     if collision_margin is not None:
         if not collision_margin >= 0:
             raise ValueError(f"--collision-margin must be >= 0 metres, got {collision_margin}")
@@ -152,6 +166,9 @@ def add_fit_config_flags(p) -> None:
     p.add_argument("--pose-space", choices=("best", "angles", "latent"), default=None,
                    help="body joints fitted as angles, in the pose prior's latent space (plus a residual), or "
                         "the body stage both ways keeping the better fit (default: FitConfig.pose_space, best)")
+    p.add_argument("--deterministic", action="store_true",
+                   help="the same inputs and seed give the same fit, bit for bit (CPU: Dr.Jit on one thread, "
+                        "~15%% slower); without it two runs differ by drjit's summation order")
 
 
 def _cmd_fit(args) -> int:
@@ -161,7 +178,7 @@ def _cmd_fit(args) -> int:
     inputs = read_inputs(args.seg, args.labels, args.image, args.instances, args.person, args.keypoints, args.camera,
                          args.body_init, args.garments)
     cfg = fit_config(args.iters, args.resolution, args.seed, args.collision_margin, not args.no_latent_search,
-                     args.pose_space)
+                     args.pose_space, args.deterministic)
     result = run_fit(inputs, args.out, cfg, args.body, args.device, args.weights, args.skinning)
     ious = ", ".join(f"{k} {v:.3f}" for k, v in result.iou.items())
     print(f"dig fit: {args.out}: IoU {ious}; {result.seconds['total_s']:.1f} s "

@@ -636,3 +636,51 @@ def test_best_probe_resumes_the_chosen_branch(tmp_path, anny_body, tiny_weights,
     assert [h["total"] for h in res.history] == [h["total"] for h in alone.history]
     assert torch.equal(res.garments["upper"].z, alone.garments["upper"].z)
     assert torch.equal(res.body.pose, alone.body.pose) and torch.equal(res.body.betas, alone.body.betas)
+
+
+def test_deterministic_fit_repeats_bit_for_bit(tmp_path, anny_body, tiny_weights):
+    """FitConfig.deterministic: drjit's pool runs on one thread during the fit (and gets its
+    thread count back after), so the same inputs and seed give the same numbers, even with a
+    multi-threaded pool around the fit."""
+    import drjit as dr
+
+    from fitting.fit_command import fit_config, run_fit
+
+    assert fit_config(deterministic=True).deterministic and not fit_config().deterministic
+    inputs = tiny_upper_inputs(tmp_path, anny_body)
+    cfg = FitConfig(iters=12, resolution=64, mc_resolution=33, reextract_every=3, deterministic=True)
+    before = dr.thread_count()
+    dr.set_thread_count(max(2, before))
+    try:
+        runs = []
+        for k in range(2):
+            res = run_fit(inputs, str(tmp_path / f"run{k}"), cfg, weights=str(tiny_weights), show_progress=False)
+            assert dr.thread_count() == max(2, before)  # given back
+            runs.append(res)
+    finally:
+        dr.set_thread_count(before)
+    a, b = runs
+    assert [h["total"] for h in a.history] == [h["total"] for h in b.history]
+    assert torch.equal(a.garments["upper"].z, b.garments["upper"].z)
+    assert torch.equal(a.body.pose, b.body.pose) and torch.equal(a.body.transl, b.body.transl)
+    assert json.loads((tmp_path / "run0" / "report.json").read_text())["config"]["deterministic"] is True
+
+
+def test_deterministic_fit_runs_on_one_drjit_thread(anny_body, monkeypatch):
+    """While a deterministic fit runs, drjit has one thread (a fit without the flag keeps the pool's)."""
+    import drjit as dr
+
+    seen = []
+    pose, transl = upright()
+    target = body_render(anny_body, pose, transl)
+    before = dr.thread_count()
+    dr.set_thread_count(max(2, before))
+    try:
+        for det in (True, False):
+            cfg = FitConfig(iters=2, stage_fractions=(1.0, 0.0, 0.0), deterministic=det)
+            Fitter(anny_body, {}, target, CAM, cfg, init={"transl": transl[0].numpy()},
+                   progress=lambda *a: seen.append((det, dr.thread_count()))).run()
+    finally:
+        dr.set_thread_count(before)
+    assert {n for d, n in seen if d} == {1}
+    assert {n for d, n in seen if not d} == {max(2, before)}
