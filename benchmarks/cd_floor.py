@@ -65,7 +65,8 @@ def chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a - b[ia]).pow(2).sum(-1).mean() + (b - a[ib]).pow(2).sum(-1).mean()
 
 
-def oracle(item: Path, garment: str, skinning: str, iters: int, lr: float, samples: int, trace: bool = False) -> dict:
+def oracle(item: Path, garment: str, skinning: str, iters: int, lr: float, samples: int, trace: bool = False,
+           check_every: int = 50) -> dict:
     """Fit z to the simulated garment; returns the start's and the oracle's CD (×1e-4, the
     eval's metric on the final full-resolution extraction)."""
     from dig_models.metrics import chamfer_distance
@@ -95,7 +96,11 @@ def oracle(item: Path, garment: str, skinning: str, iters: int, lr: float, sampl
     cd_start = final_cd()
     g.z.requires_grad_(True)
     opt = torch.optim.Adam([g.z], lr=lr)
-    best = (float("inf"), g.z.detach().clone())
+    # the z kept is the one of the lowest CD by the eval's own metric, checked every
+    # ``check_every`` iterations (the start included): the loss is taken on the decimated
+    # fitting meshes, the metric on the final full-resolution extraction
+    best = (cd_start, g.z.detach().clone())
+    trace_rows = []
     for i in range(iters):
         for grp in opt.param_groups:  # cosine decay to a tenth: large steps first, then settle
             grp["lr"] = lr * (0.1 + 0.45 * (1 + math.cos(math.pi * i / iters)))
@@ -105,15 +110,22 @@ def oracle(item: Path, garment: str, skinning: str, iters: int, lr: float, sampl
         _, posed, _ = fitter.render_all("garments", i, render=False)
         drawn = drawn or surface_samples(posed[garment], g.faces, samples, gen)
         loss = chamfer(points_at(posed[garment], g.faces, drawn), target)
-        if float(loss.detach()) < best[0]:
-            best = (float(loss.detach()), g.z.detach().clone())
-        if trace and i % 10 == 0:
-            print(f"  {i:4d} sampled CD {1e4 * float(loss.detach()):.2f}", flush=True)
         opt.zero_grad()
         loss.backward()
         opt.step()
-    g.z = best[1]  # the z of the lowest sampled CD seen (Adam's last step may overshoot)
-    return {"start": cd_start, "oracle": final_cd()}
+        if (i + 1) % check_every == 0 or i + 1 == iters:
+            z = g.z
+            g.z = z.detach().clone()
+            cd = final_cd()
+            trace_rows.append((i + 1, 1e4 * float(loss.detach()), cd))
+            if trace:
+                print(f"  {i + 1:4d} sampled CD {trace_rows[-1][1]:.2f}, metric {cd:.2f}", flush=True)
+            if cd < best[0]:
+                best = (cd, g.z.clone())
+            g.z = z
+            fitter._extract(g)  # back to the fitting mesh (final_cd extracted at full resolution)
+            drawn = None
+    return {"start": cd_start, "oracle": best[0], "checks": trace_rows}
 
 
 def main() -> None:

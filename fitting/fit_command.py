@@ -110,14 +110,15 @@ def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", d
     config = config or FitConfig()
     t0 = time.perf_counter()
     h, w = inputs.labels.shape
-    bar = tqdm(total=config.iters, desc="fit", unit="it", disable=not show_progress, leave=False)
+    bar = None  # made once the models loaded: a missing weight file's error stays one line
 
     def progress(stage, i, n, terms):
         bar.set_postfix_str(f"{stage} loss {terms['total']:.3f}")
         bar.update(1)
 
     fitter, cam, full_cam = build_fitter(inputs, config, body_spec, device, weights, skinning, progress)
-    bar.total = fitter.total_iterations()  # pose_space='best' runs the body stage twice
+    # pose_space='best' runs the body stage twice
+    bar = tqdm(total=fitter.total_iterations(), desc="fit", unit="it", disable=not show_progress, leave=False)
     result = fitter.run()
     bar.close()
     # report the camera at the input's resolution
