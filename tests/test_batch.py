@@ -146,7 +146,7 @@ def test_kill_9_then_rerun_loses_nothing_and_repeats_nothing(tmp_path, good_item
     assert 1 <= len(before) < 4, before  # killed with work finished and work left
     # the rerun's fit flags reach the items it fits (the `dig fit` flags, shared)
     r = dig("batch", str(src), "--out", str(out), "--workers", "1", *TINY, "--no-latent-search",
-            "--collision-margin", "0.002")
+            "--collision-margin", "0.002", "--deterministic")
     assert r.returncode == 0, r.stderr
     n = len(before)
     assert f"4 ok ({4 - n} fitted, {n} skipped as complete), 0 failed" in r.stdout, r.stdout
@@ -157,7 +157,7 @@ def test_kill_9_then_rerun_loses_nothing_and_repeats_nothing(tmp_path, good_item
     assert all((out / k / "report.json").is_file() for k in after)
     for k in set(after) - set(before):
         cfg = json.loads((out / k / "report.json").read_text())["config"]
-        assert cfg["latent_search"] is False and cfg["collision_margin"] == 0.002
+        assert cfg["latent_search"] is False and cfg["collision_margin"] == 0.002 and cfg["deterministic"] is True
     assert not (out / ".partial").exists()
     assert {r["status"] for r in read_summary(out).values()} == {"ok"}
 
