@@ -134,7 +134,7 @@ def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", d
 
 def fit_config(iters: int | None = None, resolution: int = 256, seed: int = 0,
                collision_margin: float | None = None, latent_search: bool = True, pose_space: str | None = None,
-               deterministic: bool = False):
+               deterministic: bool = False, choose_after: str = "body"):
     """The FitConfig of the `dig fit` / `dig batch` flags (None: FitConfig's default), validated."""
     from fitting.fit import FitConfig
 
@@ -153,6 +153,10 @@ def fit_config(iters: int | None = None, resolution: int = 256, seed: int = 0,
         cfg = replace(cfg, collision_margin=collision_margin)
     if pose_space is not None:
         cfg = replace(cfg, pose_space=pose_space)  # FitConfig refuses an unknown one
+    if choose_after not in ("body", "end"):
+        raise ValueError(f"--choose-after must be body or end, got {choose_after!r}")
+    if choose_after == "end":  # each branch runs the whole garment stage (FitConfig.best_probe_iters)
+        cfg = replace(cfg, best_probe_iters=cfg.stage_iters()[2])
     return cfg
 
 
@@ -167,6 +171,10 @@ def add_fit_config_flags(p) -> None:
     p.add_argument("--pose-space", choices=("best", "angles", "latent"), default=None,
                    help="body joints fitted as angles, in the pose prior's latent space (plus a residual), or "
                         "the body stage both ways keeping the better fit (default: FitConfig.pose_space, best)")
+    p.add_argument("--choose-after", choices=("body", "end"), default="body",
+                   help="with --pose-space best: keep the better branch after the body stage, or run both "
+                        "branches to the end of the fit (garments included) and keep the better one: ~1.5x "
+                        "the time, body error 80 -> 71 mm on dig eval-synthetic --variants ours_no_init")
     p.add_argument("--deterministic", action="store_true",
                    help="the same inputs and seed give the same fit, bit for bit (CPU: Dr.Jit on one thread, "
                         "~15%% slower); without it two runs differ by drjit's summation order")
@@ -179,7 +187,7 @@ def _cmd_fit(args) -> int:
     inputs = read_inputs(args.seg, args.labels, args.image, args.instances, args.person, args.keypoints, args.camera,
                          args.body_init, args.garments)
     cfg = fit_config(args.iters, args.resolution, args.seed, args.collision_margin, not args.no_latent_search,
-                     args.pose_space, args.deterministic)
+                     args.pose_space, args.deterministic, args.choose_after)
     result = run_fit(inputs, args.out, cfg, args.body, args.device, args.weights, args.skinning)
     ious = ", ".join(f"{k} {v:.3f}" for k, v in result.iou.items())
     print(f"dig fit: {args.out}: IoU {ious}; {result.seconds['total_s']:.1f} s "

@@ -325,6 +325,12 @@ def test_fit_config_pose_space_flag():
         fit_config(pose_space="euler")
     with pytest.raises(ValueError, match="best_probe_iters"):
         FitConfig(best_probe_iters=-1)
+    # --choose-after end: each branch of 'best' runs the whole garment stage before the choice
+    assert fit_config().best_probe_iters == 0
+    assert fit_config(choose_after="end").best_probe_iters == FitConfig().stage_iters()[2] == 68
+    assert fit_config(iters=20, choose_after="end").best_probe_iters == FitConfig(iters=20).stage_iters()[2] == 9
+    with pytest.raises(ValueError, match="--choose-after must be body or end"):
+        fit_config(choose_after="garments")
 
 
 def test_keypoint_sigma_schedule():
@@ -610,13 +616,15 @@ def test_best_pose_space_keeps_the_better_branch(anny_body, one_drjit_thread):
     assert alone.pose_space == {"chosen": chosen}
 
 
-@pytest.mark.parametrize("winner", ["angles", "latent"])
+@pytest.mark.parametrize("winner,probe", [("angles", 3), ("latent", 3), ("latent", 6)],
+                         ids=["angles", "latent", "latent-at-the-end"])
 def test_best_probe_resumes_the_chosen_branch(tmp_path, anny_body, tiny_weights, one_drjit_thread, monkeypatch,
-                                              winner):
+                                              winner, probe):
     """pose_space='best' with a garment: each branch runs its latent search and
     ``best_probe_iters`` garment iterations before the choice, and the chosen one resumes
     with its own Adam moments, step-size schedule, skinning cache and collider: the fit
-    equals that space run alone, whichever branch wins."""
+    equals that space run alone, whichever branch wins; with the whole garment stage as the
+    probe (``--choose-after end``) the winner has nothing left to run."""
     from fitting.fit_command import run_fit
 
     score = Fitter.data_score
@@ -624,10 +632,10 @@ def test_best_probe_resumes_the_chosen_branch(tmp_path, anny_body, tiny_weights,
     monkeypatch.setattr(Fitter, "data_score", lambda self, stage, it: score(self, stage, it) + (
         10.0 if (self._latent is not None) == (loser == "latent") else 0.0))
     inputs = tiny_upper_inputs(tmp_path, anny_body)
-    cfg = FitConfig(iters=14, resolution=64, mc_resolution=33, reextract_every=3, best_probe_iters=3)
+    cfg = FitConfig(iters=14, resolution=64, mc_resolution=33, reextract_every=3, best_probe_iters=probe)
     res = run_fit(inputs, str(tmp_path / "best"), cfg, weights=str(tiny_weights), show_progress=False)
     ps = res.pose_space
-    assert ps["chosen"] == winner and ps["probe_garment_iterations"] == 3 and ps["data_terms"][loser] > 10.0
+    assert ps["chosen"] == winner and ps["probe_garment_iterations"] == probe and ps["data_terms"][loser] > 10.0
     assert [h["iteration"] for h in res.history] == list(range(14))  # the chosen branch's iterations only
     assert len([h for h in res.history if h["stage"] == 2]) == 6
     alone = run_fit(inputs, str(tmp_path / "alone"), replace(cfg, pose_space=winner),
