@@ -204,6 +204,34 @@ costs ~10 s a fit, so the default stays the body-stage choice (``best_probe_iter
 probe20 and probe10 / probe68 runs predate two exactness fixes of the resume (each branch its own
 skinning cache and collider BVH); final and final2 include them.
 
+Session 19 (the same machine and items). The GT-body and SMPLicit fits re-run with today's
+code (out/eval_s19_gt, ``--variants ours_gt_body,smplicit``), and under them the CD our models
+reach when z is fitted to the simulated garment itself, by the 3D Chamfer distance of the
+posed garment, the true body fixed (``benchmarks/cd_floor.py out/eval_s19_gt``: 300 Adam
+steps from the image fit's z, the best z by the eval's own metric kept; ``closest``: the same
+with SMPLicit's closest-vertex draping, no collision step, from the ``smplicit`` fit's z):
+
+| CD (×10⁻⁴), upper / lower | image fit | 3D oracle (floor) |
+|---|---|---|
+| ours (learned draping) | 4.84 / 5.05 | 3.68 / 4.38 |
+| SMPLicit draping | 7.20 / 8.68 (the SMPLicit procedure) | 5.96 / 7.14 |
+
+SMPLicit's fit over ours: 1.49× / 1.72× (session 13: 1.43× / 1.70×); over our oracle floor,
+1.96× / 1.98×. A 4× lower CD than the SMPLicit row is not reachable with these models even with
+the simulated garment given in 3D: the floor is set by the garment SDF's latent space and the
+draping on held-out garments, not by the image loss (trousers items 001 and 017: 13.1 / 12.5 fitted,
+12.4 / 11.6 in the oracle). The paper's 4× compares two garment models; here every row shares
+one.
+
+``ours_no_init`` with the choice made at the end of the fit (``--set best_probe_iters=68``,
+``dig fit --choose-after end``; out/eval_s19_probe68): centred MVE 71.0 mm (upper 73.4, lower
+68.5), mean IoU 0.916 / 0.900, centred CD 21.7 / 37.4, IR 0.29 / 0.78 %; session 18's run gave
+71.4 mm. Against session 18's rerun of the default (body-stage choice, 81.6 mm): better on 15 of 20 items,
+mean IoU 0.901 → 0.908 (better on 16 of 20). The gain sits on the items where the
+latent branch ends better but lags after the body stage (005: 100 → 38 mm, 012: 146 → 42,
+009: 76 → 52). It costs 1.65× the time of a fit (``benchmarks/fit.py``, interleaved medians 63.6
+against 38.5 s), so it is an option (``--choose-after end``), not the default. Per item, the two end-choice runs differ by 6.6 mm on average.
+
 Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks
 (so removing a variant's entry from an item's ``results.json`` redoes just that fit, and
