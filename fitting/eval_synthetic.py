@@ -226,11 +226,15 @@ one.
 ``ours_no_init`` with the choice made at the end of the fit (``--set best_probe_iters=68``,
 ``dig fit --choose-after end``; out/eval_s19_probe68): centred MVE 71.0 mm (upper 73.4, lower
 68.5), mean IoU 0.916 / 0.900, centred CD 21.7 / 37.4, IR 0.29 / 0.78 %; session 18's run gave
-71.4 mm. Against session 18's rerun of the default (body-stage choice, 81.6 mm): better on 15 of 20 items,
-mean IoU 0.901 → 0.908 (better on 16 of 20). The gain sits on the items where the
-latent branch ends better but lags after the body stage (005: 100 → 38 mm, 012: 146 → 42,
-009: 76 → 52). It costs 1.65× the time of a fit (``benchmarks/fit.py``, interleaved medians 63.6
-against 38.5 s), so it is an option (``--choose-after end``), not the default. Per item, the two end-choice runs differ by 6.6 mm on average.
+71.4 mm. Against the default's two runs (78.7, 81.6 mm), each item averaged over its two runs
+per choice: a paired −9.0 ± 6.7 mm (one standard error), better on 11 of 20 items, mean IoU
+0.901 → 0.909 (better on 15 of 20: the choice is made on the data terms), median 68.8 → 65.5 mm.
+The gain sits on a few items where the latent branch ends better but lags after the body
+stage (005: 94 → 36 mm, 012: 146 → 32, 009: 71 → 49); others got worse (004: 95 → 118, 018: 62
+→ 80). At the end of the fit the latent branch won on 16 of 20 items (15 in session 18), after
+the body stage on 4 and 7 (the two runs). It costs 1.65× the time of a fit (``benchmarks/fit.py``,
+interleaved medians 63.6 against 38.5 s), so it is an option (``--choose-after end``), not the
+default. Per item, the two end-choice runs differ by 6.6 mm on average.
 
 Items are resumable:
 each item's results are written atomically, and a rerun fits only the variants an item lacks
