@@ -226,9 +226,15 @@ one.
 ``ours_no_init`` with the choice made at the end of the fit (``--set best_probe_iters=68``,
 ``dig fit --choose-after end``; out/eval_s19_probe68): centred MVE 71.0 mm (upper 73.4, lower
 68.5), mean IoU 0.916 / 0.900, centred CD 21.7 / 37.4, IR 0.29 / 0.78 %; session 18's run gave
-71.4 mm. Against the default's two runs (78.7, 81.6 mm), each item averaged over its two runs
-per choice: a paired −9.0 ± 6.7 mm (one standard error), better on 11 of 20 items, mean IoU
-0.901 → 0.909 (better on 15 of 20: the choice is made on the data terms), median 68.8 → 65.5 mm.
+71.4 mm. The default (choice after the body stage) run a third time (out/eval_s19_default): 77.5
+mm, mean IoU 0.905 / 0.897. Against its three runs (78.7, 81.6, 77.5 mm), each item averaged
+over its runs per choice: a paired −8.1 ± 6.5 mm (one standard error), better on 10 of 20
+items, mean IoU 0.901 → 0.909 (better on 15 of 20: the choice is made on the data terms),
+median 69.2 → 65.5 mm. The runs' means do not overlap (71.0–71.4 against 77.5–81.6), but the
+per-item test is weak: the gain is a few items'. Turned people (``--max-yaw 45``,
+out/eval_s19_yaw45_end, one run): 76.3 mm, mean IoU 0.895, against 78.4 / 0.890 for the
+body-stage choice (out/eval_s17_yaw45_best), 75.4 for a 20-iteration probe and 85.7 for angles:
+there the end-of-fit choice gains nothing beyond the noise.
 The gain sits on a few items where the latent branch ends better but lags after the body
 stage (005: 94 → 36 mm, 012: 146 → 32, 009: 71 → 49); others got worse (004: 95 → 118, 018: 62
 → 80). At the end of the fit the latent branch won on 16 of 20 items (15 in session 18), after

@@ -374,11 +374,12 @@ class FitConfig:
             (``benchmarks/fit.py``, interleaved: 58.8 s against 48.9 s). The whole garment stage
             (68, ``--choose-after end`` in ``dig fit`` / ``dig batch``: two complete fits, the one
             with the lower data terms kept) gave 71.4 and 71.0 mm in two runs (sessions 18, 19),
-            against 78.7 and 81.6 with 0: per item averaged over the two runs each, a paired
-            −9.0 ± 6.7 mm (one standard error), better on 11 of 20 items (large gains on a few:
-            146 → 32 mm on one), mean IoU 0.902 → 0.909 (better on 15 of 20), for 1.65× the time (``benchmarks/fit.py``,
-            session 19, interleaved medians: 63.6 s against 38.5 s; over the 60 s target, so not
-            the default). (Default: 0)
+            against 78.7, 81.6 and 77.5 with 0: per item averaged over each choice's runs, a
+            paired −8.1 ± 6.5 mm (one standard error), better on 10 of 20 items (large gains on
+            a few: 146 → 32 mm on one), mean IoU 0.901 → 0.909 (better on 15 of 20); on turned
+            people (``--max-yaw 45``, one run) 76.3 against 78.4 mm; for 1.65× the
+            time (``benchmarks/fit.py``, session 19, interleaved medians: 63.6 s against 38.5 s;
+            over the 60 s target, so not the default). (Default: 0)
         deterministic: run Dr.Jit's CPU pool on one thread while fitting, so that the same
             inputs and seed give the same fit bit for bit on a machine. With several threads
             the render's gradients are summed by atomic scatter-adds in whatever order the

@@ -174,7 +174,7 @@ def add_fit_config_flags(p) -> None:
     p.add_argument("--choose-after", choices=("body", "end"), default="body",
                    help="with --pose-space best: keep the better branch after the body stage, or run both "
                         "branches to the end of the fit (garments included) and keep the better one: ~1.7x "
-                        "the time (mean body error 80 -> 71 mm on dig eval-synthetic --variants ours_no_init)")
+                        "the time (mean body error 79 -> 71 mm on dig eval-synthetic --variants ours_no_init)")
     p.add_argument("--deterministic", action="store_true",
                    help="the same inputs and seed give the same fit, bit for bit (CPU: Dr.Jit on one thread, "
                         "~15%% slower); without it two runs differ by drjit's summation order")
