@@ -136,17 +136,28 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=8000, help="surface points per mesh in the oracle's loss")
     ap.add_argument("--items", default=None, help="comma-separated item numbers (default: all)")
     ap.add_argument("--skinning", default="both", choices=("both", "learned", "closest"))
-    ap.add_argument("--trace", action="store_true", help="print the sampled CD every 10 iterations")
+    ap.add_argument("--trace", action="store_true", help="print the sampled CD and the metric at each check")
     args = ap.parse_args()
     torch.manual_seed(0)
     folder = Path(args.folder)
     items = sorted((folder / "items").glob("[0-9][0-9][0-9]_*"))
+    if not items:
+        raise SystemExit(f"{folder}: no dig eval-synthetic items here (items/NNN_*)")
     if args.items:
-        keep = {int(k) for k in args.items.split(",")}
+        try:
+            keep = {int(k) for k in args.items.split(",")}
+        except ValueError:
+            raise SystemExit(f"--items {args.items}: expected comma-separated item numbers") from None
         items = [p for p in items if int(p.name[:3]) in keep]
     kinds = ("learned", "closest") if args.skinning == "both" else (args.skinning,)
     out_file = folder / "cd_floor.json"
-    done = json.loads(out_file.read_text()) if out_file.is_file() else {}  # resumable, per item and kind
+    settings = {"iters": args.iters, "lr": args.lr, "samples": args.samples}
+    # resumable, per item and kind; only with the settings the file was started with
+    record = json.loads(out_file.read_text()) if out_file.is_file() else {"settings": settings, "items": {}}
+    if record.get("settings") != settings:
+        raise SystemExit(f"{out_file}: made with {record.get('settings')}, this run has {settings}; "
+                         "remove the file or use those settings")
+    done = record["items"]
     print(f"{'item':44} {'garment':7}" + "".join(f" {k + ' fit':>12} {k + ' floor':>13}" for k in kinds))
     for item in items:
         rec = json.loads((item / "results.json").read_text())
@@ -159,7 +170,7 @@ def main() -> None:
             row[k] = oracle(item, garment, k, args.iters, args.lr, args.samples, args.trace)
             row[k]["seconds"] = time.perf_counter() - t
             tmp = out_file.with_name(out_file.name + ".tmp")
-            tmp.write_text(json.dumps(done, indent=2))
+            tmp.write_text(json.dumps(record, indent=2))
             os.replace(tmp, out_file)
         print(f"{item.name:44} {garment:7}" + "".join(
             f" {row[k]['start']:12.2f} {row[k]['oracle']:13.2f}" if k in row else f" {'–':>12} {'–':>13}"
