@@ -674,7 +674,7 @@ def test_deterministic_fit_repeats_bit_for_bit(tmp_path, anny_body, tiny_weights
     assert json.loads((tmp_path / "run0" / "report.json").read_text())["config"]["deterministic"] is True
 
 
-def test_deterministic_fit_runs_on_one_drjit_thread(anny_body, monkeypatch):
+def test_deterministic_fit_runs_on_one_drjit_thread(anny_body):
     """While a deterministic fit runs, drjit has one thread (a fit without the flag keeps the pool's)."""
     import drjit as dr
 
