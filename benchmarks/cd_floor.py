@@ -76,7 +76,7 @@ def oracle(item: Path, garment: str, skinning: str, iters: int, lr: float, sampl
     inputs = read_inputs(str(item / "seg.png"), "cihp", camera=str(item / "camera.json"),
                          body_init=str(item / "init_truth.json"), garments=garment)
     cfg = replace(FitConfig(), optimise_body=False, **({"collision_margin": 0.0} if skinning == "closest" else {}))
-    fitter, _, _ = build_fitter(inputs, cfg, skinning=skinning)
+    fitter = build_fitter(inputs, cfg, skinning=skinning)[0]
     g = fitter.garments[garment]
     for m in (g.model.sdf, g.model.skinning, fitter.body):
         for q in (m.parameters() if m is not None else ()):

@@ -389,6 +389,9 @@ class FitConfig:
             42.3 s; the renders 13.8 against 8.2 s). No effect on CUDA, whose atomics keep their
             order free. ``dig batch`` workers on one core each are deterministic anyway.
             (Default: False)
+        crop_margin: the fit renders a window around the person widened by this share of the
+            person's box on every side (:mod:`fitting.crop`), so the person gets the render's
+            pixels however much of the photo they fill; < 0: the whole photo. (Default: 0.1)
     """
 
     iters: int = 150
@@ -448,6 +451,7 @@ class FitConfig:
     lr_pose_latent: float = 0.05
     best_probe_iters: int = 0
     deterministic: bool = False
+    crop_margin: float = 0.1
 
     def __post_init__(self):
         if self.global_keypoints not in ("auto", "torso", "all"):
@@ -629,13 +633,19 @@ class Fitter:
         config: :class:`FitConfig`; pose_prior / shape_prior: energies (modules) or None.
         keypoints: 2D keypoints at the render resolution, or None.
         init: ``--body-init`` values.
+        known: (H, W) float, 1 where the target says something, 0 on unknown pixels (labels no
+            model represents, pixels outside the photo): those pixels count in no loss term.
+            None: every pixel is known.
     """
 
     def __init__(self, body: BodyModel, garments: dict[str, GarmentModel], target: torch.Tensor, camera: Camera,
                  config: FitConfig = FitConfig(), pose_prior=None, shape_prior=None, keypoints: Keypoints | None = None,
-                 init: dict | None = None, optimise_focal: bool = False, device: str = "auto", progress=None):
+                 init: dict | None = None, optimise_focal: bool = False, device: str = "auto", progress=None,
+                 known: torch.Tensor | None = None):
         self.body, self.config, self.camera = body, config, camera
         self.target = target
+        self.known = None if known is None or bool((known >= 1).all()) else known.to(target.dtype)
+        self._known_levels: dict[tuple[int, int], torch.Tensor] = {}
         self.pose_prior, self.shape_prior = pose_prior, shape_prior
         self.keypoints = keypoints
         self.optimise_focal = optimise_focal
@@ -652,7 +662,8 @@ class Fitter:
         self.garment_level = self._level(gw, gh, config.garment_spp, device)[1:]
         self.fine_level = self._level(w, h, config.garment_spp, device)[1:] if config.fine_iters > 0 else self.garment_level
         self._level_now = (self.renderer, self.target)
-        self.params = initial_body(body, target, camera, init)
+        extent = target if self.known is None else torch.cat([target, (1.0 - self.known)[..., None]], -1)
+        self.params = initial_body(body, extent, camera, init)
         self._init = init
         self.garments = {g: GarmentState(m, m.mean_latent.clone()) for g, m in garments.items()}
         self.meshing = _meshing(config.mc_resolution)  # the final extraction
@@ -709,6 +720,19 @@ class Fitter:
         if (w, h) == (w0, h0) and spp == self.config.spp:
             return cam, self.renderer, target
         return cam, MaskRenderer(cam, num_classes=3, spp=spp, device=device, grad_spp=self.config.grad_spp), target
+
+    def known_masks(self, masks: torch.Tensor) -> torch.Tensor:
+        """(h, w, C) rendered masks with the unknown pixels zeroed (the target is zero there too),
+        so they add to no intersection or union; the known mask is area-averaged to (h, w)."""
+        if self.known is None:
+            return masks
+        h, w = masks.shape[:2]
+        k = self._known_levels.get((h, w))
+        if k is None:
+            k = self.known if self.known.shape == (h, w) else torch.nn.functional.interpolate(
+                self.known[None, None], size=(h, w), mode="area")[0, 0]
+            self._known_levels[(h, w)] = k = k[..., None].contiguous()
+        return masks * k
 
     # ---------------------------------------------------------------- garments
     def _extract(self, g: GarmentState, decimate: bool = True) -> None:
@@ -847,7 +871,7 @@ class Fitter:
                 t = time.perf_counter()
                 masks = renderer.render(meshes, seed=self.config.seed * 100003 + 7919 + k)
                 self.timing["render"] += time.perf_counter() - t
-                losses.append(float(soft_iou_loss(masks, target)))
+                losses.append(float(soft_iou_loss(self.known_masks(masks), target)))
                 if losses[-1] < min(losses[:-1], default=math.inf):
                     best_mesh = m
             best = int(np.argmin(losses))
@@ -965,6 +989,7 @@ class Fitter:
         c, p = self.config, self.params
         terms = {}
         target = self._level_now[1] if stage == "garments" else self.coarse_target
+        masks = self.known_masks(masks)
         if stage == "garments" or not self.garments:
             terms["iou"] = soft_iou_loss(masks, target)  # classes absent from both are ignored
         # the person silhouette; before the garments are fitted, the body alone is rendered
@@ -976,16 +1001,9 @@ class Fitter:
             person_pred, person_tgt = person_pred * keep, person_tgt * keep
         terms["silhouette"] = c.w_silhouette * soft_iou_loss(person_pred, person_tgt)
         if self._kp_names is not None and c.w_keypoints > 0:
-            j = self._to_camera(self.body.points(out, self._kp_names)[0])
-            uv = self.camera.project(j)
-            d2 = ((uv - self._kp_xy) ** 2).sum(-1) / (self.camera.width ** 2 + self.camera.height ** 2)
-            sigma2 = self._kp_sigma ** 2  # Geman-McClure: robust to wrong detections
-            conf = self._kp_conf_global if stage == "global" else self._kp_conf
-            terms["keypoints"] = (c.w_keypoints * (conf * d2 * sigma2 / (d2 + sigma2)).sum()
-                                  / c.keypoint_sigma ** 2 / len(d2))
+            terms["keypoints"] = self.keypoint_term(out, stage)
         if stage == "global" and self._facing > 0:
-            f = roma.rotvec_to_rotmat(p.pose[0, 0])[:, 2]  # the body's forward axis in the camera frame
-            terms["facing"] = self._facing * f[0] ** 2 / (f[0] ** 2 + f[2] ** 2 + 1e-12)
+            terms["facing"] = self.facing_term()
         if self._latent is not None:
             lat = self._latent
             terms["pose_prior"] = (c.w_pose_latent * (lat.z ** 2).sum()
@@ -1002,6 +1020,46 @@ class Fitter:
                 terms["interpenetration"] = c.w_interpenetration * self.interpenetration(out.vertices[0], posed)
         total = sum(terms.values())
         return total, {k: float(v.detach()) for k, v in terms.items()}
+
+    def keypoint_term(self, out, stage: str) -> torch.Tensor:
+        """w_k Σ conf · ρ(‖π(J) − k‖² / diag²) / σ² / K with ρ Geman-McClure at scale σ (robust to
+        wrong detections); in the global stage the trunk's keypoints only (``global_keypoints``)."""
+        c = self.config
+        j = self._to_camera(self.body.points(out, self._kp_names)[0])
+        uv = self.camera.project(j)
+        d2 = ((uv - self._kp_xy) ** 2).sum(-1) / (self.camera.width ** 2 + self.camera.height ** 2)
+        sigma2 = self._kp_sigma ** 2
+        conf = self._kp_conf_global if stage == "global" else self._kp_conf
+        return c.w_keypoints * (conf * d2 * sigma2 / (d2 + sigma2)).sum() / c.keypoint_sigma ** 2 / len(d2)
+
+    def facing_term(self) -> torch.Tensor:
+        """w_facing sin² of the body's turn about the vertical (its forward axis in the camera frame)."""
+        f = roma.rotvec_to_rotmat(self.params.pose[0, 0])[:, 2]
+        return self._facing * f[0] ** 2 / (f[0] ** 2 + f[2] ** 2 + 1e-12)
+
+    def place(self) -> FitResult:
+        """The body placed with no image optimisation, garments at their starting code: from the
+        mask's box (:func:`initial_body`), and with keypoints the global stage's keypoint and
+        facing terms alone (no render) followed by the limbs turned onto their keypoints. The
+        baseline that shows what the silhouette fit adds (`dig eval real`)."""
+        if self._kp_names:
+            n = self.config.stage_iters(bool(self.garments))[0]
+            p = self.params
+            opt = torch.optim.Adam([{"params": [p.transl], "lr": self.config.lr_transl},
+                                    {"params": [p.pose], "lr": self.config.lr_pose},
+                                    {"params": [p.log_focal], "lr": self.config.lr_focal if self.optimise_focal else 0.0}])
+            for t in (p.transl, p.pose, p.log_focal):
+                t.requires_grad_(True)
+            for i in range(n):
+                self._kp_sigma = _keypoint_sigma_schedule(self.config, "global", i, n, 1)
+                opt.zero_grad()
+                out = self.body(p.betas, p.pose, p.transl)
+                loss = self.keypoint_term(out, "global") + (self.facing_term() if self._facing > 0 else 0.0)
+                loss.backward()
+                p.pose.grad[0, 1:] = 0.0  # the global stage turns the root only
+                opt.step()
+            self.lift_limbs()
+        return self._result()
 
     def smplicit_loss(self) -> tuple[torch.Tensor, dict[str, float]]:
         """The garment stage's loss with ``garment_loss='smplicit'`` (:mod:`fitting.smplicit_fit`):
@@ -1392,7 +1450,7 @@ class Fitter:
             [MeshInput(self._to_camera(out.vertices[0]), self.body.faces, 0)]
             + [MeshInput(self._to_camera(v), self.garments[k].faces, LABEL_OF[k], two_sided=True)
                for k, v in posed.items()], spp=32)
-        iou = iou_per_class(masks, self.target)
+        iou = iou_per_class(self.known_masks(masks), self.target)
         ious = {name: float(iou[i]) for i, name in enumerate(DIG_CLASSES) if not math.isnan(float(iou[i]))}
         cam = self.camera
         s = float(torch.exp(p.log_focal))

@@ -27,6 +27,8 @@ class FitInputs:
     body_init: dict | None
     garments: list[str]
     source: str
+    labels_format: str = "grey ids"   # how the label map was read (fitting.inputs.load_label_ids)
+    person: dict | None = None        # which person was chosen: {"id", "of", "split": "instances" | "automatic"}
 
 
 def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instances: str | None = None,
@@ -34,15 +36,33 @@ def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instan
                 body_init: str | None = None, garments: str = "auto") -> FitInputs:
     """Read and validate every input of a fit; raises ValueError / FileNotFoundError."""
     from fitting.camera import load_camera
-    from fitting.inputs import (garments_present, load_body_init, load_instances, load_keypoints, load_label_map,
-                                load_photo, select_person)
+    from fitting.inputs import (garments_present, load_body_init, load_instances, load_keypoints,
+                                load_label_ids, load_photo, select_person)
+    from fitting.labels import to_dig_labels
 
-    lab = load_label_map(seg, labels)
+    ids, fmt = load_label_ids(seg, labels)
+    lab = to_dig_labels(ids, labels, source=seg)
     size = (lab.shape[1], lab.shape[0])
     inst = load_instances(instances, size) if instances else None
-    if person is not None and inst is None:
-        raise ValueError("--person needs --instances")
-    lab = select_person(lab, inst, person, seg)
+    split = "instances"
+    if inst is None:
+        inst, split = split_label_map(ids, lab, labels, keypoints), "automatic"
+        if inst.max() <= 1 and person in (None, 1):
+            inst = None  # one person: the label map as it is
+        elif person is not None and not 1 <= person <= inst.max():
+            raise ValueError(f"{seg}: --person {person}: the label map splits into {int(inst.max())} people "
+                             f"(1 the largest)")
+    chosen_person = None
+    if inst is not None:
+        present = np.unique(inst[inst > 0])
+        pid = person if person is not None else (1 if split == "automatic" else None)
+        lab = select_person(lab, inst, pid, seg)
+        if pid is None:
+            ids_, counts = np.unique(inst[inst > 0], return_counts=True)
+            pid = int(ids_[np.argmax(counts)])
+        chosen_person = {"id": int(pid), "of": len(present), "split": split}
+    else:
+        lab = select_person(lab, None, None, seg)
     photo = load_photo(image, size) if image else None
     kp = load_keypoints(keypoints, person_mask=lab > 0) if keypoints else None
     cam = None
@@ -58,21 +78,32 @@ def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instan
         bad = [g for g in chosen if g not in ("upper", "lower")]
         if bad or not chosen:
             raise ValueError(f"--garments must be auto, upper, lower or upper,lower; got {garments!r}")
-    return FitInputs(lab, photo, kp, cam, init, chosen, seg)
+    return FitInputs(lab, photo, kp, cam, init, chosen, seg, fmt, chosen_person)
+
+
+def split_label_map(ids: np.ndarray, labels: np.ndarray, convention: str, keypoints: str | None = None) -> np.ndarray:
+    """(H, W) instance map of a label map without one (:func:`fitting.people.split_people`): people
+    seeded by the keypoint file's people when it has several, else by their heads; 1 the largest."""
+    from fitting.inputs import body25_people, read_openpose
+    from fitting.people import split_people
+
+    kp_people = body25_people(read_openpose(keypoints)) if keypoints else None
+    return split_people(ids, labels, convention, kp_people if kp_people and len(kp_people) > 1 else None)
 
 
 def build_fitter(inputs: FitInputs, config=None, body_spec: str = "anny", device: str = "auto",
                  weights: str | None = None, skinning: str = "learned", progress=None):
     """The :class:`fitting.fit.Fitter` of one input, not run yet: models loaded (a missing
-    weight file fails here), the label map resized to ``config.resolution``. Returns
-    ``(fitter, render camera, input camera)``."""
+    weight file fails here), the window around the person (:func:`fitting.crop.person_crop`)
+    resampled to ``config.resolution``. Returns ``(fitter, render camera, input camera, crop)``."""
     import torch
 
     from dig_models.body import load_body_model
     from dig_models.garment_model import load_garment_model
+    from fitting.crop import person_crop
     from fitting.fit import FitConfig, Fitter, default_camera, resize_labels
     from fitting.inputs import Keypoints
-    from fitting.labels import one_hot
+    from fitting.labels import known_mask, one_hot
 
     config = config or FitConfig()
     h, w = inputs.labels.shape
@@ -85,22 +116,26 @@ def build_fitter(inputs: FitInputs, config=None, body_spec: str = "anny", device
 
         pose_prior, shape_prior = load_pose_prior(path=prior_file(config.pose_prior)), ShapePrior()
     full_cam = inputs.camera or default_camera(w, h)
-    small = resize_labels(inputs.labels, config.resolution)
+    crop = person_crop(inputs.labels, config.crop_margin)
+    small = resize_labels(crop.labels(inputs.labels), config.resolution)
     sh, sw = small.shape
-    cam = full_cam.resized(sw, sh)
+    cam = crop.camera(full_cam).resized(sw, sh)
     target = torch.from_numpy(one_hot(small))
     kp = None
     if inputs.keypoints is not None:
         k = inputs.keypoints
-        kp = Keypoints(k.xy * np.array([sw / w, sh / h]), k.confidence, k.joints)
+        kp = Keypoints(crop.to_crop_pixels(k.xy, sw, sh), k.confidence, k.joints)
     fitter = Fitter(body, garment_models, target, cam, config, pose_prior, shape_prior, kp, inputs.body_init,
-                    optimise_focal=inputs.camera is None, device=device, progress=progress)
-    return fitter, cam, full_cam
+                    optimise_focal=inputs.camera is None, device=device, progress=progress,
+                    known=torch.from_numpy(known_mask(small)))
+    return fitter, cam, full_cam, crop
 
 
 def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", device: str = "auto",
-            weights: str | None = None, skinning: str = "learned", show_progress: bool = True):
-    """Fit and write the outputs; returns the :class:`fitting.fit.FitResult`."""
+            weights: str | None = None, skinning: str = "learned", show_progress: bool = True,
+            place_only: bool = False):
+    """Fit and write the outputs; returns the :class:`fitting.fit.FitResult`. ``place_only``: the
+    body placed with no image optimisation (:meth:`fitting.fit.Fitter.place`), the baseline."""
     from tqdm import tqdm
 
     from fitting.camera import Camera
@@ -116,20 +151,41 @@ def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", d
         bar.set_postfix_str(f"{stage} loss {terms['total']:.3f}")
         bar.update(1)
 
-    fitter, cam, full_cam = build_fitter(inputs, config, body_spec, device, weights, skinning, progress)
+    fitter, cam, full_cam, crop = build_fitter(inputs, config, body_spec, device, weights, skinning, progress)
     # pose_space='best' runs the body stage twice
     bar = tqdm(total=fitter.total_iterations(), desc="fit", unit="it", disable=not show_progress, leave=False)
-    result = fitter.run()
+    result = fitter.place() if place_only else fitter.run()
     bar.close()
-    # report the camera at the input's resolution
+    # report the camera of the full photo (the focal factor fitted, the principal point of the input)
     s = result.camera.fx / cam.fx
     result.camera = Camera(full_cam.fx * s, full_cam.fy * s, full_cam.cx, full_cam.cy, w, h)
     result.seconds["total_s"] = time.perf_counter() - t0
+    kp_error = keypoint_error(fitter, result, inputs.keypoints) if inputs.keypoints is not None else None
     write_outputs(out, result, body_spec, fitter.body.faces, extra_params={"labels_input": inputs.source},
-                  extra_report={"render_resolution": [cam.width, cam.height], "garments_fitted": inputs.garments,
-                                "skinning": skinning, "config": {k: v for k, v in vars(config).items()}},
-                  photo=inputs.photo, image_size=(w, h))
+                  extra_report={"render_resolution": [cam.width, cam.height], "crop": crop.to_dict(),
+                                "garments_fitted": inputs.garments, "labels_format": inputs.labels_format,
+                                "person": inputs.person, "keypoint_error_px": kp_error,
+                                "fit": "placed" if place_only else "fitted", "skinning": skinning,
+                                "config": {k: v for k, v in vars(config).items()}},
+                  photo=inputs.photo, image_size=(w, h), crop=crop)
     return result
+
+
+def keypoint_error(fitter, result, keypoints) -> float | None:
+    """Mean distance in photo pixels between the confident (> 0.1) keypoints and the fitted body's
+    points they detect, projected through the fitted full-photo camera; None without any."""
+    import torch
+
+    names = [j for j in keypoints.joints if fitter.body.has_point(j)]
+    keep = [k for k, j in enumerate(keypoints.joints) if fitter.body.has_point(j) and keypoints.confidence[k] > 0.1]
+    if not keep:
+        return None
+    b = result.body
+    with torch.no_grad():
+        out = fitter.body(b.betas, b.pose, b.transl)
+        uv = result.camera.project(fitter.body.points(out, names)[0]).numpy()
+    idx = [names.index(keypoints.joints[k]) for k in keep]
+    return float(np.linalg.norm(uv[idx] - keypoints.xy[keep], axis=-1).mean())
 
 
 def fit_config(iters: int | None = None, resolution: int = 256, seed: int = 0,
@@ -204,7 +260,9 @@ def register(sub) -> None:
     p.add_argument("--image", help="the photo (for overlay.png)")
     p.add_argument("--labels", default="cihp", choices=("cihp", "lip", "atr", "simple"), help="label convention")
     p.add_argument("--instances", help="instance map PNG (0 background, k person k)")
-    p.add_argument("--person", type=int, help="person id in the instance map (default: the largest)")
+    p.add_argument("--person", type=int,
+                   help="person id in the instance map; without --instances, the K-th largest person of the "
+                        "label map's automatic split (fitting/people.py) (default: the largest)")
     p.add_argument("--keypoints", help="OpenPose JSON (BODY_25, or COCO 18)")
     p.add_argument("--camera", help='CAMERA.json {"fx","fy","cx","cy","width","height"}; default: f = 1.2 × longer side, focal fitted')
     p.add_argument("--body-init", help="JSON with betas / pose / transl to start from")

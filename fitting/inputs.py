@@ -43,25 +43,36 @@ def _read_image(path: Path, what: str):
         raise ValueError(f"{path}: unreadable or truncated {what} ({e})") from None
 
 
-def load_label_map(path: str | Path, convention: str = "cihp") -> np.ndarray:
-    """(H, W) uint8 DIG labels (0 bg, 1 body, 2 upper, 3 lower) from a label-map image.
+def load_label_ids(path: str | Path, convention: str = "cihp") -> tuple[np.ndarray, str]:
+    """(H, W) source label ids of a label-map image and the format read.
 
-    Palette ('P'), grey ('L', 'I;16', 'I') images hold label ids directly; an RGB image is
-    accepted only when its three channels are equal (a grey map saved as RGB).
+    Palette ('P') and grey ('L', 'I;16', 'I') images hold label ids directly (``"palette ids"``,
+    ``"grey ids"``); an RGB image is a grey map saved as RGB when its three channels are equal
+    (``"grey ids"``), otherwise a parser's colour visualisation in the VOC palette
+    (``"voc colours"``; a colour outside the palette is an error naming it).
     """
+    from fitting.labels import decode_palette_colours, num_labels
+
     path = Path(path)
+    num_labels(convention)  # an unknown convention fails before the file is read
     im = _read_image(path, "label map")
-    if im.mode in ("P", "L", "I;16", "I", "I;16B"):
-        lab = np.asarray(im)
-    elif im.mode in ("RGB", "RGBA"):
+    if im.mode == "P":
+        return np.asarray(im), "palette ids"
+    if im.mode in ("L", "I;16", "I", "I;16B"):
+        return np.asarray(im), "grey ids"
+    if im.mode in ("RGB", "RGBA"):
         arr = np.asarray(im.convert("RGB"))
-        if not (np.array_equal(arr[..., 0], arr[..., 1]) and np.array_equal(arr[..., 0], arr[..., 2])):
-            raise ValueError(f"{path}: a colour image, not a label map; save the parser's label ids "
-                             "(palette or grey PNG), not its colour visualisation")
-        lab = arr[..., 0]
-    else:
-        raise ValueError(f"{path}: unsupported label-map mode {im.mode!r}")
-    return to_dig_labels(lab, convention, source=str(path))
+        if np.array_equal(arr[..., 0], arr[..., 1]) and np.array_equal(arr[..., 0], arr[..., 2]):
+            return arr[..., 0], "grey ids"
+        return decode_palette_colours(arr, convention, source=str(path)), "voc colours"
+    raise ValueError(f"{path}: unsupported label-map mode {im.mode!r}")
+
+
+def load_label_map(path: str | Path, convention: str = "cihp") -> np.ndarray:
+    """(H, W) uint8 DIG labels (0 bg, 1 body, 2 upper, 3 lower, 255 unknown) of a label-map image
+    (:func:`load_label_ids`)."""
+    ids, _ = load_label_ids(path, convention)
+    return to_dig_labels(ids, convention, source=str(path))
 
 
 def load_photo(path: str | Path, size: tuple[int, int]) -> np.ndarray:
@@ -112,13 +123,8 @@ class Keypoints:
     joints: tuple[str, ...]
 
 
-def load_keypoints(path: str | Path, person_mask: np.ndarray | None = None) -> Keypoints:
-    """OpenPose JSON (``people[*].pose_keypoints_2d``: BODY_25, or the COCO model's 18 points)
-    → the person's keypoints.
-
-    With several people, the one whose confident keypoints fall most inside
-    ``person_mask`` is used.
-    """
+def read_openpose(path: str | Path) -> list[np.ndarray]:
+    """Every person of an OpenPose JSON as a (25, 3) BODY_25 or (18, 3) COCO array of x, y, confidence."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: keypoint file not found")
@@ -137,6 +143,29 @@ def load_keypoints(path: str | Path, person_mask: np.ndarray | None = None) -> K
             raise ValueError(f"{path}: people with {arrays[0].shape[0]} and {a.shape[0]} keypoints in one file")
         if not np.isfinite(a).all():
             raise ValueError(f"{path}: keypoints contain NaN or Inf")
+    return arrays
+
+
+def body25_people(arrays: list[np.ndarray]) -> list[np.ndarray]:
+    """OpenPose people (BODY_25 or COCO-18 arrays) → (25, 3) BODY_25 arrays (missing points: confidence 0)."""
+    out = []
+    for a in arrays:
+        if a.shape[0] == 18:
+            b = np.zeros((25, 3))
+            b[list(COCO18_TO_BODY25)] = a
+            a = b
+        out.append(a)
+    return out
+
+
+def load_keypoints(path: str | Path, person_mask: np.ndarray | None = None) -> Keypoints:
+    """OpenPose JSON (``people[*].pose_keypoints_2d``: BODY_25, or the COCO model's 18 points)
+    → the person's keypoints.
+
+    With several people, the one whose confident keypoints fall most inside
+    ``person_mask`` is used.
+    """
+    arrays = read_openpose(path)
 
     def score(a):
         if person_mask is None:
@@ -149,13 +178,8 @@ def load_keypoints(path: str | Path, person_mask: np.ndarray | None = None) -> K
         return s
 
     best = max(arrays, key=score)
-    if best.shape[0] == 18:
-        body25 = np.zeros((25, 3))  # missing points get confidence 0
-        body25[list(COCO18_TO_BODY25)] = best
-        idx = sorted(i for i in BODY25_POINTS if i in COCO18_TO_BODY25)
-        best = body25
-    else:
-        idx = sorted(BODY25_POINTS)
+    idx = sorted(BODY25_POINTS) if best.shape[0] == 25 else sorted(i for i in BODY25_POINTS if i in COCO18_TO_BODY25)
+    best = body25_people([best])[0]
     return Keypoints(xy=best[idx, :2].copy(), confidence=best[idx, 2].copy(), joints=tuple(BODY25_POINTS[i] for i in idx))
 
 

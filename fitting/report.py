@@ -43,15 +43,18 @@ def colourise(masks: np.ndarray) -> np.ndarray:
     return np.einsum("hwc,ck->hwk", np.clip(masks, 0, 1), CLASS_COLOURS)
 
 
-def overlay_image(result: FitResult, photo: np.ndarray | None, size: tuple[int, int]) -> np.ndarray:
-    """The fitted classes at 60 % opacity over the photo (or the target label map)."""
-    import cv2
+def overlay_image(result: FitResult, photo: np.ndarray | None, size: tuple[int, int], crop=None) -> np.ndarray:
+    """The fitted classes at 60 % opacity over the photo (or the target label map); ``crop``
+    (:class:`fitting.crop.Crop`) places the fit's window in the photo (None: the whole photo)."""
+    from fitting.crop import Crop
 
     w, h = size
-    fit = cv2.resize(colourise(result.masks.cpu().numpy()), (w, h), interpolation=cv2.INTER_LINEAR)
-    cover = cv2.resize(result.masks.cpu().numpy().sum(-1).clip(0, 1), (w, h), interpolation=cv2.INTER_LINEAR)[..., None]
+    crop = crop or Crop(0, 0, w, h)
+    masks = result.masks.cpu().numpy()
+    fit = crop.paste(colourise(masks), w, h)
+    cover = crop.paste(masks.sum(-1).clip(0, 1)[..., None], w, h)
     base = photo.astype(np.float32) if photo is not None else \
-        0.6 * cv2.resize(colourise(result.target.cpu().numpy()), (w, h), interpolation=cv2.INTER_NEAREST)
+        0.6 * crop.paste(colourise(result.target.cpu().numpy()), w, h, interpolation="nearest")
     return base * (1 - 0.6 * cover) + 0.6 * cover * fit
 
 
@@ -100,7 +103,8 @@ def loss_image(history: list[dict], size: tuple[int, int] = (640, 360)) -> np.nd
 
 
 def write_outputs(out_dir: str | Path, result: FitResult, body_model_name: str, body_faces: torch.Tensor,
-                  extra_params: dict, extra_report: dict, photo: np.ndarray | None, image_size: tuple[int, int]) -> None:
+                  extra_params: dict, extra_report: dict, photo: np.ndarray | None, image_size: tuple[int, int],
+                  crop=None) -> None:
     """Write every output of a fit into ``out_dir`` (created), all or nothing."""
     out_dir = Path(out_dir)
     tmp = out_dir.parent / f".{out_dir.name}.partial-{uuid.uuid4().hex[:8]}"
@@ -138,7 +142,7 @@ def write_outputs(out_dir: str | Path, result: FitResult, body_model_name: str, 
         }
         (tmp / "params.json").write_text(json.dumps(params, indent=2))
         (tmp / "report.json").write_text(json.dumps(report, indent=2))
-        _write_png(tmp / "overlay.png", overlay_image(result, photo, image_size))
+        _write_png(tmp / "overlay.png", overlay_image(result, photo, image_size, crop))
         _write_png(tmp / "masks.png", masks_image(result))
         _write_png(tmp / "loss.png", loss_image(result.history))
         out_dir.mkdir(parents=True, exist_ok=True)

@@ -42,7 +42,7 @@ def test_label_map_formats(tmp_path):
     assert np.array_equal(load_label_map(grey_rgb, "cihp"), dig)
     colour = tmp_path / "colour.png"
     Image.fromarray((np.random.default_rng(0).random((8, 8, 3)) * 255).astype(np.uint8)).save(colour)
-    with pytest.raises(ValueError, match="colour image, not a label map"):
+    with pytest.raises(ValueError, match=r"colour \(\d+, \d+, \d+\) at pixel .* is not in the .cihp. VOC palette"):
         load_label_map(colour)
     trunc = tmp_path / "trunc.png"
     trunc.write_bytes(p.read_bytes()[:40])
