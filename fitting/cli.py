@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "fitting.batch",
     "dig_models.eval_commands",
     "fitting.eval_synthetic",
+    "fitting.eval_real",  # after dig_models.eval_commands: it adds `dig eval real`
 )
 
 
