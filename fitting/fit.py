@@ -599,14 +599,21 @@ def default_camera(width: int, height: int) -> Camera:
     return Camera(f, f, width / 2, height / 2, width, height)
 
 
-def initial_body(body: BodyModel, target: torch.Tensor, camera: Camera, init: dict | None = None) -> BodyParams:
+def initial_body(body: BodyModel, target: torch.Tensor, camera: Camera, init: dict | None = None,
+                 cut_below: bool = False) -> BodyParams:
     """Upright and facing the camera, placed and sized from the person's bounding box
-    (or ``init`` values where given): depth = f · 1.7 m / box height."""
+    (or ``init`` values where given): depth = f · 1.65 m / box height. ``cut_below``: the person
+    leaves the frame at the bottom, so the box holds the top of the body only: depth = f · 0.5 m /
+    box width (a trunk's width with the arms down), the head's top at the box's top."""
     person = target.sum(-1) > 0.5
     ys, xs = torch.nonzero(person, as_tuple=True)
     h_px = float(ys.max() - ys.min() + 1)
     cy_px, cx_px = float(ys.float().mean()), float(xs.float().mean())
     depth = camera.fy * 1.65 / max(h_px, 1.0)
+    if cut_below:
+        w_px = float(xs.max() - xs.min() + 1)
+        depth = min(depth, camera.fx * 0.5 / max(w_px, 1.0))
+        cy_px = float(ys.min()) + 0.5 * camera.fy * 1.65 / depth
     transl = torch.tensor([[(cx_px - camera.cx) * depth / camera.fx, (cy_px - camera.cy) * depth / camera.fy, depth]])
     pose = torch.zeros(1, body.num_joints, 3)
     pose[0, 0] = torch.tensor([math.pi, 0.0, 0.0])  # y-up body frame → y-down camera, facing −z
@@ -663,7 +670,7 @@ class Fitter:
         self.fine_level = self._level(w, h, config.garment_spp, device)[1:] if config.fine_iters > 0 else self.garment_level
         self._level_now = (self.renderer, self.target)
         extent = target if self.known is None else torch.cat([target, (1.0 - self.known)[..., None]], -1)
-        self.params = initial_body(body, extent, camera, init)
+        self.params = initial_body(body, extent, camera, init, cut_below=self._cut_below())
         self._init = init
         self.garments = {g: GarmentState(m, m.mean_latent.clone()) for g, m in garments.items()}
         self.meshing = _meshing(config.mc_resolution)  # the final extraction
@@ -720,6 +727,19 @@ class Fitter:
         if (w, h) == (w0, h0) and spp == self.config.spp:
             return cam, self.renderer, target
         return cam, MaskRenderer(cam, num_classes=3, spp=spp, device=device, grad_spp=self.config.grad_spp), target
+
+    def _cut_below(self) -> bool:
+        """Whether the person's lowest pixels touch unknown ones below them (the photo's border)."""
+        if self.known is None:
+            return False
+        person = self.target.sum(-1) > 0.5
+        rows = torch.nonzero(person.any(1)).flatten()
+        if len(rows) == 0:
+            return False
+        y = int(rows[-1])
+        if y + 1 >= person.shape[0]:  # the render's own edge
+            return True
+        return bool((person[y] & (self.known[y + 1] < 0.5)).sum() > 0.5 * person[y].sum())
 
     def known_masks(self, masks: torch.Tensor) -> torch.Tensor:
         """(h, w, C) rendered masks with the unknown pixels zeroed (the target is zero there too),

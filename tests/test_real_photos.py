@@ -1,0 +1,236 @@
+"""Real-photo inputs: the crop camera, unknown pixels, people cut by the border, several people
+without an instance map, parsers' colour label maps, and `dig eval real` end to end."""
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from fitting.camera import Camera
+from fitting.crop import Crop, person_crop
+from fitting.labels import BODY, LOWER, UNKNOWN, UPPER, decode_palette_colours, to_dig_labels, voc_palette
+
+ROOT = Path(__file__).resolve().parent.parent
+EXAMPLE = ROOT / "examples" / "tshirt_trousers"
+
+
+def test_crop_camera_maps_photo_pixels_to_crop_pixels():
+    """A mesh projected through the photo's camera and mapped into the resampled crop lands where
+    the crop's camera projects it, within 0.01 px; the inverse gives the photo's camera back."""
+    full = Camera(610.0, 590.0, 251.3, 377.9, 500, 752)
+    crop = person_crop(np.pad(np.ones((300, 120), np.uint8), ((200, 252), (150, 230))), margin=0.1)
+    assert (crop.x0, crop.y0, crop.width, crop.height) == (120, 170, 180, 360)
+    sw, sh = 128, 256
+    cam = crop.camera(full).resized(sw, sh)
+    pts = torch.tensor(np.random.default_rng(0).uniform([-0.5, -0.9, 2.5], [0.5, 0.9, 4.0], (500, 3)),
+                       dtype=torch.float64)
+    via_photo = crop.to_crop_pixels(full.project(pts).numpy(), sw, sh)
+    assert np.abs(via_photo - cam.project(pts).numpy()).max() < 0.01
+    back = crop.full_camera(cam, 500, 752)
+    assert np.allclose([back.fx, back.fy, back.cx, back.cy], [full.fx, full.fy, full.cx, full.cy], atol=1e-9)
+
+
+def test_crop_outside_the_photo_is_unknown_and_pastes_back():
+    lab = np.zeros((40, 30), np.uint8)
+    lab[5:40, 10:20] = BODY  # the person leaves the frame at the bottom
+    crop = person_crop(lab, margin=0.2)
+    window = crop.labels(lab)
+    assert window.shape == (crop.height, crop.width)
+    below = window[-(crop.y0 + crop.height - 40):]
+    assert (below == UNKNOWN).all()
+    assert (window == BODY).sum() == (lab == BODY).sum()
+    pasted = crop.paste(window.astype(np.float32)[..., None], 30, 40, interpolation="nearest")[..., 0]
+    assert np.array_equal(pasted == BODY, lab == BODY)
+
+
+def test_unknown_labels_per_convention():
+    cihp = np.array([[0, 1, 2, 3, 4, 5, 6, 7, 9, 11, 12, 13, 19]])
+    assert to_dig_labels(cihp, "cihp").tolist() == [[0, UNKNOWN, UNKNOWN, UNKNOWN, UNKNOWN, UPPER, UPPER, UPPER,
+                                                     LOWER, UNKNOWN, LOWER, BODY, BODY]]
+    atr = np.array([[1, 2, 3, 8, 16, 17, 11, 4, 5]])
+    assert to_dig_labels(atr, "atr").tolist() == [[UNKNOWN] * 6 + [BODY, UPPER, LOWER]]
+    simple = np.array([[0, 1, 2, 3, 255]])
+    assert to_dig_labels(simple, "simple").tolist() == [[0, BODY, UPPER, LOWER, UNKNOWN]]
+
+
+def test_unknown_pixels_change_no_gradient(anny_body):
+    """With unknown pixels, the loss and its gradient w.r.t. the rendered masks are the same
+    whatever the masks hold there, and the gradient there is zero."""
+    from fitting.fit import FitConfig, Fitter
+
+    h = w = 32
+    target = torch.zeros(h, w, 3)
+    target[8:28, 12:20, 0] = 1.0
+    known = torch.ones(h, w)
+    known[:6] = 0.0  # e.g. hair
+    fitter = Fitter(anny_body, {}, target, Camera(80.0, 80.0, 16.0, 16.0, w, h), FitConfig(iters=3), known=known)
+    out = anny_body(fitter.params.betas, fitter.params.pose, fitter.params.transl)
+    grads, losses = [], []
+    for fill in (0.0, 1.0):
+        masks = torch.rand(h, w, 3, generator=torch.Generator().manual_seed(0))
+        masks[:6] = fill
+        masks.requires_grad_(True)
+        total, terms = fitter.loss("garments", out, masks)
+        (g,) = torch.autograd.grad(total, masks)
+        grads.append(g)
+        losses.append(float(total.detach()))
+    assert losses[0] == pytest.approx(losses[1], abs=1e-7)
+    assert torch.equal(grads[0][:6], torch.zeros_like(grads[0][:6]))
+    assert torch.allclose(grads[0], grads[1])
+
+
+def test_voc_palette_colour_maps_decode_and_off_palette_colours_fail(tmp_path):
+    from fitting.inputs import load_label_ids
+
+    pal = voc_palette()
+    assert pal[:4].tolist() == [[0, 0, 0], [128, 0, 0], [0, 128, 0], [128, 128, 0]]
+    assert pal[15].tolist() == [192, 128, 128]
+    rng = np.random.default_rng(1)
+    for convention, n in (("lip", 20), ("cihp", 20), ("atr", 18)):
+        ids = rng.integers(0, n, (12, 9)).astype(np.uint8)
+        path = tmp_path / f"{convention}.png"
+        Image.fromarray(pal[ids]).save(path)
+        got, fmt = load_label_ids(path, convention)
+        assert fmt == "voc colours" and np.array_equal(got, ids)
+    rgb = pal[np.zeros((4, 4), np.int64)]
+    rgb[2, 3] = (1, 2, 3)
+    with pytest.raises(ValueError, match=r"x\.png: colour \(1, 2, 3\) at pixel \(3, 2\) is not in the 'atr' VOC"):
+        decode_palette_colours(rgb, "atr", "x.png")
+    rgb[2, 3] = pal[19]  # a CIHP id, outside ATR's 18 labels
+    with pytest.raises(ValueError, match="not in the 'atr' VOC palette"):
+        decode_palette_colours(rgb, "atr", "x.png")
+
+
+def two_people(gap: int = 0) -> np.ndarray:
+    """A CIHP label map of two drawn people standing side by side, touching (gap 0)."""
+    lab = np.zeros((120, 90), np.uint8)
+    for x0 in (10, 45 + gap):
+        lab[10:24, x0 + 8:x0 + 22] = 13          # face
+        lab[6:10, x0 + 8:x0 + 22] = 2            # hair
+        lab[24:70, x0:x0 + 35] = 5               # upper clothes, as wide as the gap between the people
+        lab[70:115, x0 + 4:x0 + 31] = 9          # pants
+    return lab
+
+
+def test_two_people_without_an_instance_map_are_split_and_selectable(tmp_path):
+    from fitting.fit_command import read_inputs
+
+    lab = two_people()
+    path = tmp_path / "seg.png"
+    Image.fromarray(lab).save(path)
+    one = read_inputs(str(path), "cihp", person=1)
+    two = read_inputs(str(path), "cihp", person=2)
+    assert one.person == {"id": 1, "of": 2, "split": "automatic"} and two.person["id"] == 2
+    matched = set()
+    for inp in (one, two):
+        got = inp.labels > 0
+        ious = {}
+        for x0 in (10, 45):
+            drawn = np.zeros_like(lab, bool)
+            drawn[:, x0:x0 + 35] = True
+            drawn &= lab > 0
+            ious[x0] = (got & drawn).sum() / (got | drawn).sum()
+        best = max(ious, key=ious.get)
+        assert ious[best] > 0.9, ious
+        matched.add(best)
+    assert matched == {10, 45}
+    assert not ((one.labels > 0) & (two.labels > 0)).any()
+    with pytest.raises(ValueError, match="splits into 2 people"):
+        read_inputs(str(path), "cihp", person=3)
+    # one person: the label map as it is, --person 1 allowed
+    single = np.where(np.arange(90)[None] < 45, lab, 0).astype(np.uint8)
+    Image.fromarray(single).save(path)
+    assert np.array_equal(read_inputs(str(path), "cihp", person=1).labels, to_dig_labels(single, "cihp"))
+
+
+def test_a_person_cut_by_the_border_keeps_the_legs(anny_body):
+    """A body whose legs leave the frame (the label map holds it down to the hips) is fitted with
+    its feet below the frame: the pixels past the border are unknown, not background."""
+    from fitting.crop import person_crop
+    from fitting.fit import FitConfig, Fitter
+    from fitting.labels import known_mask, one_hot
+    from fitting.render import MaskRenderer, MeshInput
+    from tests.test_fit import upright
+
+    full = Camera(300.0, 300.0, 48.0, 64.0, 96, 128)
+    pose, transl = upright(transl=(0.0, 0.45, 4.0))
+    with torch.no_grad():
+        out = anny_body(None, pose, transl)
+    m = MaskRenderer(full, 3, 4).render_target([MeshInput(out.vertices[0], anny_body.faces, 0)], spp=16)
+    lab = np.where(m[..., 0].numpy() > 0.5, BODY, 0).astype(np.uint8)
+    cut = 72
+    assert lab[cut - 1].any(), "the body must cross the cut"
+    photo = lab[:cut]
+    crop = person_crop(photo, 0.1)
+    window = crop.labels(photo)
+    cam = crop.camera(Camera(full.fx, full.fy, full.cx, full.cy, 96, cut))
+    fitter = Fitter(anny_body, {}, torch.from_numpy(one_hot(window)), cam,
+                    FitConfig(iters=30, pose_space="angles", lift_limbs=False), known=torch.from_numpy(known_mask(window)))
+    res = fitter.run()
+    with torch.no_grad():
+        fitted = anny_body(res.body.betas, res.body.pose, res.body.transl)
+    feet = [anny_body.joint_index(j) for j in ("LeftFoot", "RightFoot")]
+    v = res.camera.project(fitted.joints[0, feet])[:, 1] + crop.y0
+    assert (v > cut + 10).all(), f"feet at rows {v.tolist()}, the frame ends at {cut}"
+    height = float(fitted.vertices[0, :, 1].max() - fitted.vertices[0, :, 1].min())
+    assert height > 1.3
+
+
+def test_eval_real_on_a_tiny_set_writes_its_tables(tmp_path):
+    """Two cases — the example with keypoints, and two copies of it side by side in one label map
+    with no instance map — give the table with the baseline rows, the JSON and the contact sheet."""
+    root = tmp_path / "real"
+    a = root / "single"
+    a.mkdir(parents=True)
+    for f in ("seg.png", "keypoints.json", "camera.json"):
+        shutil.copy(EXAMPLE / f, a / f)
+    (a / "item.json").write_text(json.dumps({"labels": "cihp"}))
+    b = root / "pair"
+    b.mkdir()
+    seg = np.asarray(Image.open(EXAMPLE / "seg.png"))
+    Image.fromarray(np.concatenate([seg, seg], axis=1)).save(b / "seg.png")
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "fitting.cli", "eval", "real", str(root), "--out", str(out), "--iters", "6",
+           "--resolution", "48", "--pose-space", "angles", "--set", "mc_resolution=33", "--set", "fit_mc_resolution=33"]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    doc = json.loads((out / "eval_real.json").read_text())
+    keys = set(doc["summary"])
+    for k in ("fit, with keypoints|all", "fit, label map alone|all", "placed, with keypoints|all",
+              "placed, label map alone|all"):
+        assert k in keys
+    pair = [c for c in doc["cases"] if c["case"] == "pair" and c["variant"] == "fit"][0]
+    assert pair["people"] == 2 and pair["split"] == "automatic" and len(pair["units"]) == 1
+    assert set(pair["per_person"]) == {"1", "2"}
+    single = [c for c in doc["cases"] if c["case"] == "single" and c["variant"] == "fit"][0]
+    assert 0.0 < single["units"][0]["person"] <= 1.0 and single["keypoint_error_px"][0] >= 0.0
+    md = (out / "eval_real.md").read_text()
+    assert "placed, label map alone" in md and "| pair | fit | 2 |" in md
+    sheet = Image.open(out / "contact_sheet.png")
+    assert sheet.size[0] > 100 and sheet.size[1] > 100
+    # a rerun resumes: every fit is there, nothing is refitted
+    r2 = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert r2.returncode == 0 and json.loads((out / "eval_real.json").read_text())["summary"] == doc["summary"]
+
+
+def test_score_masks_known_values():
+    from fitting.eval_real import score_masks
+
+    gt = np.zeros((20, 20), np.uint8)
+    gt[5:15, 5:15] = BODY
+    gt[5:10, 5:15] = UPPER
+    pred = np.zeros_like(gt)
+    pred[5:15, 5:15] = BODY
+    valid = np.ones_like(gt, bool)
+    s = score_masks(pred, gt, valid)
+    assert s["person"] == 1.0 and s["body"] == pytest.approx(0.5) and s["upper"] == 0.0 and s["lower"] is None
+    assert s["boundary_f"] == 1.0
+    valid[5:10] = False  # the upper garment's rows unknown
+    assert score_masks(pred, gt, valid)["body"] == 1.0
+    assert math.isclose(score_masks(np.zeros_like(gt), gt, np.ones_like(valid))["person"], 0.0)
