@@ -79,6 +79,7 @@ class FitJob:
     pose_space: str | None = None  # None: FitConfig's default
     deterministic: bool = False
     choose_after: str = "body"
+    overrides: tuple = ()  # --set FIELD=VALUE strings
 
 
 # ---------------------------------------------------------------------------------------------
@@ -293,7 +294,7 @@ def fit_payload(name: str, payload: dict, options: dict, job: FitJob, threads: i
                              local.get("keypoints"), local.get("camera"), None, opt["garments"])
         inputs = replace(inputs, source=payload["seg"][0])
         cfg = fit_config(opt["iters"], opt["resolution"], opt["seed"], job.collision_margin, job.latent_search,
-                         job.pose_space, job.deterministic, job.choose_after)
+                         job.pose_space, job.deterministic, job.choose_after, job.overrides)
         result = run_fit(inputs, str(tmp / "out"), cfg, job.body, job.device, job.weights, job.skinning,
                          show_progress=False)
         files = {p.name: p.read_bytes() for p in sorted((tmp / "out").iterdir()) if p.is_file()}
@@ -588,14 +589,14 @@ def _cmd_batch(args) -> int:
     from fitting.fit_command import fit_config
 
     fit_config(args.iters, args.resolution, args.seed, args.collision_margin, pose_space=args.pose_space,
-               choose_after=args.choose_after)  # bad flags fail before DIR is touched
+               choose_after=args.choose_after, overrides=args.set)  # bad flags fail before DIR is touched
     items = list_items(args.input)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out}: exists and is not a folder")
     job = FitJob(args.labels, args.garments, args.iters, args.resolution, args.seed, args.device, args.body,
                  args.weights, args.skinning, args.collision_margin, not args.no_latent_search, args.pose_space,
-                 args.deterministic, args.choose_after)
+                 args.deterministic, args.choose_after, tuple(args.set))
     summary = run_batch(items, out, job, args.workers, args.ray, show_progress=not args.no_progress)
     print(f"dig batch: {summary.line(out)}", file=sys.stderr if summary.failed else sys.stdout)
     return 1 if summary.failed else 0

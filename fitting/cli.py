@@ -1,7 +1,8 @@
 """The `dig` command line: one entry point, one subcommand per job.
 
-Every expected error (bad input, missing file or library) becomes one line on stderr
-and a non-zero exit status; ``DIG_DEBUG=1`` shows the traceback instead.
+Every expected error becomes one line on stderr: a refused input (bad or missing file, bad
+flag) exits with status 2, a failure of the machine or a library with 1, and a batch or an
+evaluation that ran but lost some items with 1; ``DIG_DEBUG=1`` shows the traceback instead.
 """
 from __future__ import annotations
 
@@ -50,7 +51,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("dig: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, TypeError, FileNotFoundError, RuntimeError, OSError, KeyError) as e:
+    except (ValueError, TypeError, FileNotFoundError, KeyError) as e:  # a refused input
+        if os.environ.get("DIG_DEBUG"):
+            raise
+        print(f"dig {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except (RuntimeError, OSError) as e:  # the machine or a library failed
         if os.environ.get("DIG_DEBUG"):
             raise
         print(f"dig {args.command}: error: {e}", file=sys.stderr)

@@ -374,7 +374,6 @@ def run_eval_real(root: str, out: str, config, variants=VARIANTS, tolerance: flo
 
 
 def _cmd_eval_real(args) -> int:
-    from fitting.fit import config_overrides
     from fitting.fit_command import fit_config
 
     variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
@@ -385,8 +384,7 @@ def _cmd_eval_real(args) -> int:
     if not args.boundary_tolerance > 0:
         raise ValueError(f"--boundary-tolerance must be > 0 pixels, got {args.boundary_tolerance}")
     cfg = fit_config(args.iters, args.resolution, args.seed, args.collision_margin, not args.no_latent_search,
-                     args.pose_space, args.deterministic, args.choose_after)
-    cfg = replace(cfg, **config_overrides(args.set))
+                     args.pose_space, args.deterministic, args.choose_after, args.set)
     t0 = time.perf_counter()
     doc = run_eval_real(args.dir, args.out, cfg, variants, args.boundary_tolerance)
     print((Path(args.out) / "eval_real.md").read_text(), end="")
@@ -412,6 +410,5 @@ def register(sub) -> None:
     p.add_argument("--resolution", type=int, default=256, help="longest side of the rendered masks")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--boundary-tolerance", type=float, default=3.0, help="pixels")
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="a FitConfig field")
     add_fit_config_flags(p)
     p.set_defaults(func=_cmd_eval_real)

@@ -392,6 +392,8 @@ class FitConfig:
         crop_margin: the fit renders a window around the person widened by this share of the
             person's box on every side (:mod:`fitting.crop`), so the person gets the render's
             pixels however much of the photo they fill; < 0: the whole photo. (Default: 0.1)
+        part_keypoints: without a keypoint file, place the nose, hands and ankles from the
+            parser's face, arm and shoe regions (:mod:`fitting.part_keypoints`). (Default: True)
     """
 
     iters: int = 150
@@ -452,6 +454,7 @@ class FitConfig:
     best_probe_iters: int = 0
     deterministic: bool = False
     crop_margin: float = 0.1
+    part_keypoints: bool = True
 
     def __post_init__(self):
         if self.global_keypoints not in ("auto", "torso", "all"):
@@ -591,6 +594,7 @@ class FitResult:
     latent_search: dict[str, dict] = field(default_factory=dict)  # per garment: candidates' losses, the one chosen
     limb_flips: list[str] = field(default_factory=list)  # depth flips kept, "joint:upper|lower|both"
     pose_space: dict = field(default_factory=dict)  # the body stage's parametrisation; 'best': both branches' scores
+    stage_iou: dict = field(default_factory=dict)  # per stage: IoU per class (and person) of its last render
 
 
 def default_camera(width: int, height: int) -> Camera:
@@ -684,6 +688,8 @@ class Fitter:
         self.latent_scores: dict[str, list[float]] = {}
         self.latent_candidate_names: dict[str, list[str]] = {}
         self.limb_flips: list[str] = []
+        self.stage_iou: dict[str, dict[str, float]] = {}  # per stage: IoU per class of its last render
+        self._last_render = None
         self.timing = {"marching_cubes": 0.0, "skinning_mlps": 0.0, "sdf": 0.0, "body": 0.0, "render": 0.0,
                        "backward": 0.0, "interp": 0.0, "collision": 0.0, "latent_search": 0.0, "limb_flips": 0.0}
         self.progress = progress
@@ -1289,6 +1295,7 @@ class Fitter:
             else:
                 self._run_stage(stage, n, it_global, iters)
             it_global += n
+            self._record_stage_iou()
             # the probes' garment iterations (run inside the body stage) count as garment time
             moved = {"body": -self._probe_seconds, "garments": self._probe_seconds}.get(stage, 0.0)
             self.seconds[stage] = time.perf_counter() - t_stage + moved
@@ -1328,6 +1335,7 @@ class Fitter:
                             self._extract(g)
                 out, posed, masks = self.render_all(stage, it)
                 total, terms = self.loss(stage, out, masks, posed)
+                self._last_render = (stage, masks.detach())
             opt.zero_grad()
             t = time.perf_counter()
             total.backward()
@@ -1346,6 +1354,24 @@ class Fitter:
             if self.progress is not None:
                 self.progress(stage, i, n, terms)
         return opt
+
+    def _record_stage_iou(self) -> None:
+        """Hard IoU per class of the stage's last render (before its last step) against the target
+        at that render's resolution: where a fit lost, per stage, in report.json."""
+        last = getattr(self, "_last_render", None)
+        if last is None:
+            return
+        stage, masks = last
+        target = self._level_now[1] if stage == "garments" else self.coarse_target
+        if target.shape[:2] != masks.shape[:2]:
+            return
+        iou = iou_per_class(self.known_masks(masks), target)
+        person = iou_per_class(self.known_masks(masks).amax(-1, keepdim=True), target.amax(-1, keepdim=True))[0]
+        vals = {name: float(iou[i]) for i, name in enumerate(DIG_CLASSES) if not math.isnan(float(iou[i]))}
+        if not math.isnan(float(person)):
+            vals["person"] = float(person)
+        self.stage_iou[stage] = vals
+        self._last_render = None
 
     def total_iterations(self) -> int:
         """Adam iterations :meth:`run` takes (``pose_space='best'`` runs the body stage, and the
@@ -1447,13 +1473,14 @@ class Fitter:
                 self._probe_seconds += time.perf_counter() - t
             else:
                 score = self.data_score("body", it_global + n_body)
-            branches[space] = (score, self._snapshot(opt), self.history[h0:])
+            branches[space] = (score, self._snapshot(opt), self.history[h0:], self._last_render)
             del self.history[h0:]
             logger.info("%s in %s: data terms %.4f", "body stage" + (f" + {probe} garment iterations" if probe else ""),
                         space, score)
         best = min(branches, key=lambda k: branches[k][0])
         opt = self._restore(branches[best][1])
         self.history.extend(branches[best][2])
+        self._last_render = branches[best][3]
         self.pose_space_scores = {k: v[0] for k, v in branches.items()}
         self.pose_space_chosen = best
         self.pose_space_probe = probe
@@ -1492,7 +1519,8 @@ class Fitter:
                          list(self.limb_flips),
                          {"chosen": self.pose_space_chosen or self._pose_space(),
                           **({"data_terms": self.pose_space_scores, "probe_garment_iterations": self.pose_space_probe}
-                             if self.pose_space_scores else {})})
+                             if self.pose_space_scores else {})},
+                         {k: dict(v) for k, v in self.stage_iou.items()})
 
 
 def _keypoint_sigma_schedule(c: "FitConfig", stage: str, i: int, n_global: int, n_body: int) -> float:

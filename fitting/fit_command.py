@@ -29,6 +29,7 @@ class FitInputs:
     source: str
     labels_format: str = "grey ids"   # how the label map was read (fitting.inputs.load_label_ids)
     person: dict | None = None        # which person was chosen: {"id", "of", "split": "instances" | "automatic"}
+    part_keypoints: object | None = None  # keypoints read off the part labels (fitting.part_keypoints)
 
 
 def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instances: str | None = None,
@@ -63,6 +64,9 @@ def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instan
         chosen_person = {"id": int(pid), "of": len(present), "split": split}
     else:
         lab = select_person(lab, None, None, seg)
+    from fitting.part_keypoints import keypoints_from_parts
+
+    parts = keypoints_from_parts(np.where(lab > 0, ids, 0), lab, labels)
     photo = load_photo(image, size) if image else None
     kp = load_keypoints(keypoints, person_mask=lab > 0) if keypoints else None
     cam = None
@@ -78,7 +82,7 @@ def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instan
         bad = [g for g in chosen if g not in ("upper", "lower")]
         if bad or not chosen:
             raise ValueError(f"--garments must be auto, upper, lower or upper,lower; got {garments!r}")
-    return FitInputs(lab, photo, kp, cam, init, chosen, seg, fmt, chosen_person)
+    return FitInputs(lab, photo, kp, cam, init, chosen, seg, fmt, chosen_person, parts)
 
 
 def split_label_map(ids: np.ndarray, labels: np.ndarray, convention: str, keypoints: str | None = None) -> np.ndarray:
@@ -122,8 +126,8 @@ def build_fitter(inputs: FitInputs, config=None, body_spec: str = "anny", device
     cam = crop.camera(full_cam).resized(sw, sh)
     target = torch.from_numpy(one_hot(small))
     kp = None
-    if inputs.keypoints is not None:
-        k = inputs.keypoints
+    k = inputs.keypoints if inputs.keypoints is not None else (inputs.part_keypoints if config.part_keypoints else None)
+    if k is not None:
         kp = Keypoints(crop.to_crop_pixels(k.xy, sw, sh), k.confidence, k.joints)
     fitter = Fitter(body, garment_models, target, cam, config, pose_prior, shape_prior, kp, inputs.body_init,
                     optimise_focal=inputs.camera is None, device=device, progress=progress,
@@ -165,6 +169,8 @@ def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", d
                   extra_report={"render_resolution": [cam.width, cam.height], "crop": crop.to_dict(),
                                 "garments_fitted": inputs.garments, "labels_format": inputs.labels_format,
                                 "person": inputs.person, "keypoint_error_px": kp_error,
+                                "keypoints_from": "file" if inputs.keypoints is not None else
+                                ("part labels" if config.part_keypoints and inputs.part_keypoints is not None else None),
                                 "fit": "placed" if place_only else "fitted", "skinning": skinning,
                                 "config": {k: v for k, v in vars(config).items()}},
                   photo=inputs.photo, image_size=(w, h), crop=crop)
@@ -190,9 +196,10 @@ def keypoint_error(fitter, result, keypoints) -> float | None:
 
 def fit_config(iters: int | None = None, resolution: int = 256, seed: int = 0,
                collision_margin: float | None = None, latent_search: bool = True, pose_space: str | None = None,
-               deterministic: bool = False, choose_after: str = "body"):
-    """The FitConfig of the `dig fit` / `dig batch` flags (None: FitConfig's default), validated."""
-    from fitting.fit import FitConfig
+               deterministic: bool = False, choose_after: str = "body", overrides: list[str] | tuple = ()):
+    """The FitConfig of the `dig fit` / `dig batch` / `dig eval real` flags (None: FitConfig's
+    default), ``overrides`` the ``--set FIELD=VALUE`` strings last; validated."""
+    from fitting.fit import FitConfig, config_overrides
 
     cfg = FitConfig()
     if iters is not None:
@@ -213,6 +220,9 @@ def fit_config(iters: int | None = None, resolution: int = 256, seed: int = 0,
         raise ValueError(f"--choose-after must be body or end, got {choose_after!r}")
     if choose_after == "end":  # each branch runs the whole garment stage (FitConfig.best_probe_iters)
         cfg = replace(cfg, best_probe_iters=cfg.stage_iters()[2])
+    cfg = replace(cfg, **config_overrides(list(overrides)))
+    if cfg.iters < 1:
+        raise ValueError(f"--set iters must be >= 1, got {cfg.iters}")
     return cfg
 
 
@@ -231,6 +241,8 @@ def add_fit_config_flags(p) -> None:
                    help="with --pose-space best: keep the better branch after the body stage, or run both "
                         "branches to the end of the fit (garments included) and keep the better one: ~1.7x "
                         "the time (mean body error 79 -> 71 mm on dig eval-synthetic --variants ours_no_init)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="any FitConfig field (fitting/fit.py), e.g. --set part_keypoints=False; applied last")
     p.add_argument("--deterministic", action="store_true",
                    help="the same inputs and seed give the same fit, bit for bit (CPU: Dr.Jit on one thread, "
                         "~15%% slower); without it two runs differ by drjit's summation order")
@@ -243,7 +255,7 @@ def _cmd_fit(args) -> int:
     inputs = read_inputs(args.seg, args.labels, args.image, args.instances, args.person, args.keypoints, args.camera,
                          args.body_init, args.garments)
     cfg = fit_config(args.iters, args.resolution, args.seed, args.collision_margin, not args.no_latent_search,
-                     args.pose_space, args.deterministic, args.choose_after)
+                     args.pose_space, args.deterministic, args.choose_after, args.set)
     result = run_fit(inputs, args.out, cfg, args.body, args.device, args.weights, args.skinning)
     ious = ", ".join(f"{k} {v:.3f}" for k, v in result.iou.items())
     print(f"dig fit: {args.out}: IoU {ious}; {result.seconds['total_s']:.1f} s "

@@ -138,6 +138,7 @@ def write_outputs(out_dir: str | Path, result: FitResult, body_model_name: str, 
             "latent_search": result.latent_search,
             "limb_flips": result.limb_flips,
             "pose_space": result.pose_space,
+            "iou_per_stage": result.stage_iou,
             **extra_report,
         }
         (tmp / "params.json").write_text(json.dumps(params, indent=2))

@@ -234,11 +234,11 @@ def test_listing_folders_and_manifests(tmp_path):
 
 def test_cli_bad_input_one_line_no_output(tmp_path):
     r = dig("batch", str(tmp_path / "missing"), "--out", str(tmp_path / "out"))
-    assert r.returncode == 1 and r.stderr.strip() == f"dig batch: error: {tmp_path / 'missing'}: batch input not found"
+    assert r.returncode == 2 and r.stderr.strip() == f"dig batch: error: {tmp_path / 'missing'}: batch input not found"
     assert not (tmp_path / "out").exists()
     (tmp_path / "empty").mkdir()
     r = dig("batch", str(tmp_path / "empty"), "--out", str(tmp_path / "out"), "--workers", "0")
-    assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1 and "no items" in r.stderr
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "no items" in r.stderr
     assert not (tmp_path / "out").exists()
     (tmp_path / "empty" / "a").mkdir()
     r = dig("batch", str(tmp_path / "empty"), "--out", str(tmp_path / "out"), "--ray", "127.0.0.1:1")
@@ -246,7 +246,7 @@ def test_cli_bad_input_one_line_no_output(tmp_path):
         "dig batch: error: --ray 127.0.0.1:1: cannot start or join a Ray cluster (nothing answers at 127.0.0.1:1")
     assert not (tmp_path / "out").exists()  # checked before DIR is made
     r = dig("batch", str(tmp_path / "empty"), "--out", str(tmp_path / "out"), "--collision-margin", "-1")
-    assert r.returncode == 1 and r.stderr.strip() == "dig batch: error: --collision-margin must be >= 0 metres, got -1.0"
+    assert r.returncode == 2 and r.stderr.strip() == "dig batch: error: --collision-margin must be >= 0 metres, got -1.0"
     assert not (tmp_path / "out").exists()
 
 

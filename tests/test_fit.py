@@ -218,7 +218,7 @@ def test_bad_inputs_one_line_and_no_output(tmp_path, tiny_weights):
     for args, message in cases:
         out = tmp_path / "out"
         r = dig("fit", *args, "--out", str(out))
-        assert r.returncode != 0, args
+        assert r.returncode == 2, (args, r.returncode)
         assert message in r.stderr, (args, r.stderr)
         if "invalid choice" not in r.stderr:
             lines = [ln for ln in r.stderr.strip().splitlines() if ln.startswith("dig fit")]
