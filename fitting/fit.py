@@ -394,6 +394,9 @@ class FitConfig:
             pixels however much of the photo they fill; < 0: the whole photo. (Default: 0.1)
         part_keypoints: without a keypoint file, place the nose, hands and ankles from the
             parser's face, arm and shoe regions (:mod:`fitting.part_keypoints`). (Default: True)
+        latent_candidates_per_family: the latent search also tries this many k-means centres of
+            each garment family's training codes (:func:`candidate_latents`); 1: the family
+            means only. (Default: 3)
     """
 
     iters: int = 150
@@ -455,6 +458,7 @@ class FitConfig:
     deterministic: bool = False
     crop_margin: float = 0.1
     part_keypoints: bool = True
+    latent_candidates_per_family: int = 3
 
     def __post_init__(self):
         if self.global_keypoints not in ("auto", "torso", "all"):
@@ -881,8 +885,8 @@ class Fitter:
         for name, g in self.garments.items():
             current[name] = candidate_mesh(g, g.z.detach())
         for name, g in self.garments.items():
-            cands = candidate_latents(g.model)
-            self.latent_candidate_names[name] = candidate_names(g.model)
+            cands = candidate_latents(g.model, self.config.latent_candidates_per_family)
+            self.latent_candidate_names[name] = candidate_names(g.model, self.config.latent_candidates_per_family)
             losses, best_mesh = [], current[name]
             for k, z in enumerate(cands):
                 m = current[name] if k == 0 else candidate_mesh(g, z)  # k = 0 is the mean code
@@ -1562,16 +1566,38 @@ def config_overrides(items: list[str]) -> dict:
     return out
 
 
-def candidate_latents(model: GarmentModel) -> list[torch.Tensor]:
+def candidate_latents(model: GarmentModel, per_family: int = 1) -> list[torch.Tensor]:
     """Starting codes for :meth:`Fitter.choose_latents`: the mean code first, then the mean code
     of each garment family among the training garments (the family is the last ``_`` field of
-    a garment id, e.g. ``train_lower_003_shorts``), in the order the families first appear."""
-    return [model.mean_latent.clone()] + [model.latents[idx].mean(0) for idx in _families(model).values()]
+    a garment id, e.g. ``train_lower_003_shorts``), in the order the families first appear;
+    with ``per_family`` k > 1, then the k-means centres of each family with at least 2k
+    garments (loose and tight, long and short within a family)."""
+    families = _families(model)
+    cands = [model.mean_latent.clone()] + [model.latents[idx].mean(0) for idx in families.values()]
+    return cands + [c for idx in families.values() for c in _kmeans(model.latents[idx], per_family)]
 
 
-def candidate_names(model: GarmentModel) -> list[str]:
-    """Names of :func:`candidate_latents`' codes: ``mean``, then the families."""
-    return ["mean"] + list(_families(model))
+def candidate_names(model: GarmentModel, per_family: int = 1) -> list[str]:
+    """Names of :func:`candidate_latents`' codes: ``mean``, the families, then ``family.k``."""
+    families = _families(model)
+    return ["mean"] + list(families) + [f"{name}.{k}" for name, idx in families.items()
+                                        for k in range(len(_kmeans(model.latents[idx], per_family)))]
+
+
+def _kmeans(codes: torch.Tensor, k: int, steps: int = 20) -> list[torch.Tensor]:
+    """k centres of (N, D) codes by Lloyd's iterations from farthest-point seeds (deterministic);
+    none when k < 2 or N < 2k."""
+    if k < 2 or codes.shape[0] < 2 * k:
+        return []
+    centres = [codes[0]]
+    for _ in range(1, k):
+        d = torch.cdist(codes, torch.stack(centres)).min(1).values
+        centres.append(codes[int(d.argmax())])
+    c = torch.stack(centres).clone()
+    for _ in range(steps):
+        assign = torch.cdist(codes, c).argmin(1)
+        c = torch.stack([codes[assign == j].mean(0) if (assign == j).any() else c[j] for j in range(k)])
+    return list(c)
 
 
 def _families(model: GarmentModel) -> dict[str, list[int]]:

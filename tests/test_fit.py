@@ -692,3 +692,20 @@ def test_deterministic_fit_runs_on_one_drjit_thread(anny_body):
         dr.set_thread_count(before)
     assert {n for d, n in seen if d} == {1}
     assert {n for d, n in seen if not d} == {max(2, before)}
+
+
+def test_latent_candidates_per_family_are_the_family_clusters():
+    """With per_family k, each family of at least 2k garments adds its k-means centres after the
+    family means; the names follow the codes."""
+    from dig_models.garment_model import GarmentModel
+    from fitting.fit import candidate_latents, candidate_names
+
+    lat = torch.zeros(8, 3)
+    lat[:6, 0] = torch.tensor([1.0, 1.1, 0.9, -1.0, -1.1, -0.9])  # family "a": two clusters
+    lat[6:, 1] = torch.tensor([0.5, 0.7])                        # family "b": too few for k = 2
+    ids = [f"g{i}_a" for i in range(6)] + ["g6_b", "g7_b"]
+    gm = GarmentModel("upper", _SphereSDF(GarmentSDFConfig(width=8)), lat, None, {"sdf": {"garment_ids": ids}})
+    assert len(candidate_latents(gm)) == 3
+    cands = candidate_latents(gm, per_family=2)
+    assert candidate_names(gm, per_family=2) == ["mean", "a", "b", "a.0", "a.1"]
+    assert sorted(round(float(c[0]), 4) for c in cands[3:]) == [-1.0, 1.0]
