@@ -608,11 +608,12 @@ def default_camera(width: int, height: int) -> Camera:
 
 
 def initial_body(body: BodyModel, target: torch.Tensor, camera: Camera, init: dict | None = None,
-                 cut_below: bool = False) -> BodyParams:
+                 cut_below: bool = False, facing_away: bool = False) -> BodyParams:
     """Upright and facing the camera, placed and sized from the person's bounding box
     (or ``init`` values where given): depth = f · 1.65 m / box height. ``cut_below``: the person
     leaves the frame at the bottom, so the box holds the top of the body only: depth = f · 0.5 m /
-    box width (a trunk's width with the arms down), the head's top at the box's top."""
+    box width (a trunk's width with the arms down), the head's top at the box's top.
+    ``facing_away``: the body starts with its back to the camera."""
     person = target.sum(-1) > 0.5
     ys, xs = torch.nonzero(person, as_tuple=True)
     h_px = float(ys.max() - ys.min() + 1)
@@ -625,6 +626,8 @@ def initial_body(body: BodyModel, target: torch.Tensor, camera: Camera, init: di
     transl = torch.tensor([[(cx_px - camera.cx) * depth / camera.fx, (cy_px - camera.cy) * depth / camera.fy, depth]])
     pose = torch.zeros(1, body.num_joints, 3)
     pose[0, 0] = torch.tensor([math.pi, 0.0, 0.0])  # y-up body frame → y-down camera, facing −z
+    if facing_away:
+        pose[0, 0] = torch.tensor([0.0, 0.0, math.pi])  # the same, turned half a turn about the vertical
     betas = torch.zeros(1, body.num_betas)
     for i, v in body.typical_phenotype_betas.items():
         betas[0, i] = v
@@ -648,6 +651,8 @@ class Fitter:
         config: :class:`FitConfig`; pose_prior / shape_prior: energies (modules) or None.
         keypoints: 2D keypoints at the render resolution, or None.
         init: ``--body-init`` values.
+        facing_away: the person shows their back to the camera (no face in the parse, or the
+            left shoulder's keypoint left of the right one): the body starts turned so.
         known: (H, W) float, 1 where the target says something, 0 on unknown pixels (labels no
             model represents, pixels outside the photo): those pixels count in no loss term.
             None: every pixel is known.
@@ -656,7 +661,7 @@ class Fitter:
     def __init__(self, body: BodyModel, garments: dict[str, GarmentModel], target: torch.Tensor, camera: Camera,
                  config: FitConfig = FitConfig(), pose_prior=None, shape_prior=None, keypoints: Keypoints | None = None,
                  init: dict | None = None, optimise_focal: bool = False, device: str = "auto", progress=None,
-                 known: torch.Tensor | None = None):
+                 known: torch.Tensor | None = None, facing_away: bool = False):
         self.body, self.config, self.camera = body, config, camera
         self.target = target
         self.known = None if known is None or bool((known >= 1).all()) else known.to(target.dtype)
@@ -678,7 +683,8 @@ class Fitter:
         self.fine_level = self._level(w, h, config.garment_spp, device)[1:] if config.fine_iters > 0 else self.garment_level
         self._level_now = (self.renderer, self.target)
         extent = target if self.known is None else torch.cat([target, (1.0 - self.known)[..., None]], -1)
-        self.params = initial_body(body, extent, camera, init, cut_below=self._cut_below())
+        self.facing_away = facing_away
+        self.params = initial_body(body, extent, camera, init, cut_below=self._cut_below(), facing_away=facing_away)
         self._init = init
         self.garments = {g: GarmentState(m, m.mean_latent.clone()) for g, m in garments.items()}
         self.meshing = _meshing(config.mc_resolution)  # the final extraction

@@ -30,6 +30,7 @@ class FitInputs:
     labels_format: str = "grey ids"   # how the label map was read (fitting.inputs.load_label_ids)
     person: dict | None = None        # which person was chosen: {"id", "of", "split": "instances" | "automatic"}
     part_keypoints: object | None = None  # keypoints read off the part labels (fitting.part_keypoints)
+    parts_face_away: bool = False     # the parse shows hair and no face (fitting.part_keypoints.faces_away)
 
 
 def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instances: str | None = None,
@@ -64,9 +65,10 @@ def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instan
         chosen_person = {"id": int(pid), "of": len(present), "split": split}
     else:
         lab = select_person(lab, None, None, seg)
-    from fitting.part_keypoints import keypoints_from_parts
+    from fitting.part_keypoints import faces_away, keypoints_from_parts
 
     parts = keypoints_from_parts(np.where(lab > 0, ids, 0), lab, labels)
+    away = faces_away(np.where(lab > 0, ids, 0), lab, labels)
     photo = load_photo(image, size) if image else None
     kp = load_keypoints(keypoints, person_mask=lab > 0) if keypoints else None
     cam = None
@@ -82,7 +84,7 @@ def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instan
         bad = [g for g in chosen if g not in ("upper", "lower")]
         if bad or not chosen:
             raise ValueError(f"--garments must be auto, upper, lower or upper,lower; got {garments!r}")
-    return FitInputs(lab, photo, kp, cam, init, chosen, seg, fmt, chosen_person, parts)
+    return FitInputs(lab, photo, kp, cam, init, chosen, seg, fmt, chosen_person, parts, away)
 
 
 def split_label_map(ids: np.ndarray, labels: np.ndarray, convention: str, keypoints: str | None = None) -> np.ndarray:
@@ -108,6 +110,7 @@ def build_fitter(inputs: FitInputs, config=None, body_spec: str = "anny", device
     from fitting.fit import FitConfig, Fitter, default_camera, resize_labels
     from fitting.inputs import Keypoints
     from fitting.labels import known_mask, one_hot
+    from fitting.part_keypoints import keypoints_facing_away
 
     config = config or FitConfig()
     h, w = inputs.labels.shape
@@ -129,9 +132,13 @@ def build_fitter(inputs: FitInputs, config=None, body_spec: str = "anny", device
     k = inputs.keypoints if inputs.keypoints is not None else (inputs.part_keypoints if config.part_keypoints else None)
     if k is not None:
         kp = Keypoints(crop.to_crop_pixels(k.xy, sw, sh), k.confidence, k.joints)
+    if inputs.keypoints is not None:
+        away = keypoints_facing_away(inputs.keypoints)
+    else:
+        away = config.part_keypoints and inputs.parts_face_away
     fitter = Fitter(body, garment_models, target, cam, config, pose_prior, shape_prior, kp, inputs.body_init,
                     optimise_focal=inputs.camera is None, device=device, progress=progress,
-                    known=torch.from_numpy(known_mask(small)))
+                    known=torch.from_numpy(known_mask(small)), facing_away=away)
     return fitter, cam, full_cam, crop
 
 
@@ -171,6 +178,7 @@ def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", d
                                 "person": inputs.person, "keypoint_error_px": kp_error,
                                 "keypoints_from": "file" if inputs.keypoints is not None else
                                 ("part labels" if config.part_keypoints and inputs.part_keypoints is not None else None),
+                                "facing_away": bool(fitter.facing_away),
                                 "fit": "placed" if place_only else "fitted", "skinning": skinning,
                                 "config": {k: v for k, v in vars(config).items()}},
                   photo=inputs.photo, image_size=(w, h), crop=crop)

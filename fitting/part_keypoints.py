@@ -22,6 +22,29 @@ PART_POINTS["lip"] = PART_POINTS["cihp"]
 PART_CONFIDENCE = 0.5
 
 
+def faces_away(ids: np.ndarray, dig_labels: np.ndarray, convention: str, min_pixels: int = 12) -> bool:
+    """Whether the one person in ``dig_labels`` shows the back of the head: hair, and no face."""
+    from fitting.labels import HEAD_IDS
+
+    if convention not in PART_POINTS:
+        return False
+    person = dig_labels > 0
+    face = int((np.isin(ids, PART_POINTS[convention][0][1]) & person).sum())
+    hair = int((np.isin(ids, HEAD_IDS[convention][:-1]) & person).sum())
+    return face < min_pixels <= hair
+
+
+def keypoints_facing_away(keypoints: Keypoints) -> bool:
+    """Whether detected keypoints show a back: the left shoulder left of the right one in the image."""
+    names = list(keypoints.joints)
+    if "LeftArm" not in names or "RightArm" not in names:
+        return False
+    li, ri = names.index("LeftArm"), names.index("RightArm")
+    if min(keypoints.confidence[li], keypoints.confidence[ri]) < 0.1:
+        return False
+    return bool(keypoints.xy[li, 0] < keypoints.xy[ri, 0])
+
+
 def keypoints_from_parts(ids: np.ndarray, dig_labels: np.ndarray, convention: str,
                          min_pixels: int = 12) -> Keypoints | None:
     """Keypoints of the one person in ``dig_labels`` (every non-background pixel; ``ids`` the

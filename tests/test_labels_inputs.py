@@ -7,18 +7,19 @@ from PIL import Image
 
 from fitting.camera import load_camera
 from fitting.inputs import load_body_init, load_keypoints, load_label_map, load_photo, select_person
-from fitting.labels import BODY, LOWER, UPPER, mapping_table, to_dig_labels
+from fitting.labels import BODY, LOWER, UNKNOWN, UPPER, mapping_table, to_dig_labels
 
 
 def test_mapping_tables():
     cihp = mapping_table("cihp")
     assert cihp[0] == 0 and cihp[5] == UPPER and cihp[7] == UPPER and cihp[6] == UPPER
     assert cihp[9] == LOWER and cihp[12] == LOWER
-    assert all(cihp[i] == BODY for i in (1, 2, 3, 4, 8, 10, 11, 13, 14, 15, 16, 17, 18, 19))
+    assert all(cihp[i] == BODY for i in (8, 10, 13, 14, 15, 16, 17, 18, 19))
+    assert all(cihp[i] == UNKNOWN for i in (1, 2, 3, 4, 11))  # hat, hair, glove, sunglasses, scarf
     assert np.array_equal(mapping_table("lip"), cihp)
     atr = mapping_table("atr")
     assert len(atr) == 18 and atr[4] == UPPER and atr[5] == LOWER and atr[6] == LOWER and atr[7] == UPPER
-    assert atr[8] == BODY and atr[16] == BODY
+    assert atr[8] == UNKNOWN and atr[16] == UNKNOWN and atr[11] == BODY  # belt, bag; face
     assert list(mapping_table("simple")) == [0, 1, 2, 3]
     with pytest.raises(ValueError, match="Unknown label convention"):
         mapping_table("pascal")

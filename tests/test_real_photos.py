@@ -234,3 +234,51 @@ def test_score_masks_known_values():
     valid[5:10] = False  # the upper garment's rows unknown
     assert score_masks(pred, gt, valid)["body"] == 1.0
     assert math.isclose(score_masks(np.zeros_like(gt), gt, np.ones_like(valid))["person"], 0.0)
+
+
+def test_part_keypoints_from_a_drawn_parse():
+    """Nose at the face's centre, each hand at the far end of its arm's skin from the trunk, each
+    ankle at the top of its shoe; the person's own left is CIHP 14 / 18."""
+    from fitting.part_keypoints import PART_CONFIDENCE, faces_away, keypoints_from_parts
+
+    ids = np.zeros((100, 60), np.uint8)
+    ids[5:15, 25:35] = 13            # face
+    ids[15:55, 18:42] = 5            # upper clothes
+    ids[15:25, 42:58] = 14           # left arm held out sideways (image right: a frontal view)
+    ids[30:55, 14:18] = 15           # right arm hanging
+    ids[55:90, 20:40] = 9            # pants
+    ids[90:98, 20:28] = 19           # right shoe
+    ids[90:98, 32:40] = 18           # left shoe
+    dig = to_dig_labels(ids, "cihp")
+    kp = keypoints_from_parts(ids, dig, "cihp")
+    got = dict(zip(kp.joints, kp.xy))
+    assert set(got) == {"nose", "LeftFingerBase", "RightFingerBase", "LeftFoot", "RightFoot"}
+    assert np.allclose(got["nose"], [30.0, 10.0])
+    assert got["LeftFingerBase"][0] > 54 and 15 <= got["LeftFingerBase"][1] <= 25
+    assert got["RightFingerBase"][1] > 50 and 14 <= got["RightFingerBase"][0] <= 18
+    assert got["LeftFoot"][0] > got["RightFoot"][0] and got["LeftFoot"][1] < 93
+    assert (kp.confidence == PART_CONFIDENCE).all()
+    assert not faces_away(ids, dig, "cihp")
+    back = np.where(ids == 13, 2, ids).astype(np.uint8)  # the back of the head: hair, no face
+    assert faces_away(back, to_dig_labels(back, "cihp"), "cihp")
+    assert keypoints_from_parts(ids, dig, "simple") is None
+
+
+def test_a_body_facing_away_starts_with_its_back_to_the_camera(anny_body):
+    import roma
+
+    from fitting.fit import initial_body
+    from fitting.inputs import Keypoints
+    from fitting.part_keypoints import keypoints_facing_away
+
+    target = torch.zeros(64, 64, 3)
+    target[8:60, 24:40, 0] = 1.0
+    cam = Camera(80.0, 80.0, 32.0, 32.0, 64, 64)
+    for away, sign in ((False, -1.0), (True, 1.0)):
+        p = initial_body(anny_body, target, cam, facing_away=away)
+        forward = roma.rotvec_to_rotmat(p.pose[0, 0])[:, 2]  # the body's +z in the camera frame
+        assert float(forward[2]) == pytest.approx(sign, abs=1e-6)
+        assert float(roma.rotvec_to_rotmat(p.pose[0, 0])[1, 1]) == pytest.approx(-1.0, abs=1e-6)  # head up
+    front = Keypoints(np.array([[40.0, 20.0], [24.0, 20.0]]), np.ones(2), ("LeftArm", "RightArm"))
+    assert not keypoints_facing_away(front)
+    assert keypoints_facing_away(Keypoints(front.xy[::-1].copy(), np.ones(2), front.joints))
