@@ -345,11 +345,11 @@ class Retargeter:
 
 # --------------------------------------------------------------------------- corpora
 def default_poses_dir() -> Path:
-    """``$DIG_POSES_DIR``, else ``../shared/poses/cmu`` next to the repository root."""
+    """``$DIG_POSES_DIR``, else the CMU sample shipped in the repository (``data/poses/cmu``)."""
     env = os.environ.get("DIG_POSES_DIR")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[1].parent / "shared" / "poses" / "cmu"
+    return Path(__file__).resolve().parent / "poses" / "cmu"
 
 
 @dataclass(frozen=True)

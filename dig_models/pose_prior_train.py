@@ -370,7 +370,7 @@ def _cmd(args) -> int:
 def register_train(tsub) -> None:
     """Add ``dig train pose-prior``."""
     p = tsub.add_parser("pose-prior", help="train the VPoser-style pose prior on CMU BVH (Anny) or AMASS (SMPL)")
-    p.add_argument("--poses", help="BVH or AMASS npz directory (default: $DIG_POSES_DIR or ../shared/poses/cmu)")
+    p.add_argument("--poses", help="BVH or AMASS npz directory (default: $DIG_POSES_DIR or the shipped data/poses/cmu)")
     p.add_argument("--body", default="anny", help="body model: 'anny' for BVH, 'smpl:PATH' for AMASS (default: anny)")
     p.add_argument("--out", help="weights .safetensors (default: dig_models/weights/pose_prior/cmu_mb.safetensors)")
     p.add_argument("--epochs", type=int, default=None, help=f"epochs (default: {PosePriorTrainConfig.epochs})")

@@ -217,5 +217,5 @@ def test_cloth3d_import_command(sample, smpl_path, tmp_path, capsys):
     np.testing.assert_allclose(seq.frames["pose"], poses, atol=1e-5)
     assert np.linalg.norm(seq.template_vertices - tpl, axis=1).max() < 0.01
     assert [e["id"] for e in load_index(out)] == ["01_01_s0_Tshirt"]
-    assert main(["cloth3d-import", str(d), "--out", str(out)]) == 1
+    assert main(["cloth3d-import", str(d), "--out", str(out)]) == 2
     assert "needs --smpl" in capsys.readouterr().err

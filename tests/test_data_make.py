@@ -72,7 +72,7 @@ def test_make_killed_then_resumed(tmp_path):
     assert img is not None and img.shape[0] == 120 and (img < 250).any()
     # a folder that is not a sequence: one-line error, exit 1, no image
     bad = tmp_path / "bad.png"
-    assert main(["data", "show", str(tmp_path), "--out", str(bad)]) == 1
+    assert main(["data", "show", str(tmp_path), "--out", str(bad)]) == 2
     assert not bad.exists()
 
 

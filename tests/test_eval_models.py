@@ -95,8 +95,8 @@ def test_eval_models_notes_missing_weights(setup, capsys):
     assert rc == 0
     md = capsys.readouterr().out
     assert "not available" in md and "upper_skinning.safetensors not found" in md
-    assert main(["eval", "models", "--data", str(root / "nope")]) == 1
-    assert main(["eval", "models", "--data", str(data), "--resolution", "30"]) == 1
+    assert main(["eval", "models", "--data", str(root / "nope")]) == 2
+    assert main(["eval", "models", "--data", str(data), "--resolution", "30"]) == 2
 
 
 def test_eval_models_tables_subset_merges_into_the_report(setup, capsys):
@@ -113,9 +113,9 @@ def test_eval_models_tables_subset_merges_into_the_report(setup, capsys):
     merged = json.loads((out / "eval_models.json").read_text())["classes"]["upper"]
     assert set(merged) == {"deform_hard", "order"} and merged["deform_hard"] == first["deform_hard"]
     capsys.readouterr()
-    assert main(args + ["--tables", "bogus"]) == 1
+    assert main(args + ["--tables", "bogus"]) == 2
     assert "unknown table 'bogus'" in capsys.readouterr().err
-    assert main(args + ["--tables", "order", "--max-frames", "2"]) == 1  # settings differ from the report's
+    assert main(args + ["--tables", "order", "--max-frames", "2"]) == 2  # settings differ from the report's
     assert "max_frames=0" in capsys.readouterr().err
 
 

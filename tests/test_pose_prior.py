@@ -319,12 +319,12 @@ def test_save_load_round_trip(tmp_path):
 def test_cli_rejects_bad_inputs(tmp_path, capsys):
     from fitting.cli import main
 
-    assert main(["train", "pose-prior", "--poses", str(tmp_path / "none"), "--out", str(tmp_path / "o.safetensors")]) == 1
+    assert main(["train", "pose-prior", "--poses", str(tmp_path / "none"), "--out", str(tmp_path / "o.safetensors")]) == 2
     assert "pose directory not found" in capsys.readouterr().err
-    assert main(["train", "pose-prior", "--poses", str(tmp_path), "--epochs", "0"]) == 1
+    assert main(["train", "pose-prior", "--poses", str(tmp_path), "--epochs", "0"]) == 2
     assert "--epochs must be >= 1" in capsys.readouterr().err
     for bad in ("1.5", "nan"):
-        assert main(["train", "pose-prior", "--poses", str(tmp_path), "--limb-mix", bad]) == 1
+        assert main(["train", "pose-prior", "--poses", str(tmp_path), "--limb-mix", bad]) == 2
         assert "--limb-mix must be a probability" in capsys.readouterr().err
     assert not (tmp_path / "o.safetensors").exists()
 

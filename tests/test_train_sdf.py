@@ -136,7 +136,7 @@ def test_no_proc_variant_reads_the_noproc_samples(tiny_data, tmp_path):
 def test_cli_errors_are_one_line(tmp_path, capsys):
     from fitting.cli import main
 
-    assert main(["train", "sdf", "--garment", "upper", "--data", str(tmp_path / "nope"), "--steps", "1"]) == 1
+    assert main(["train", "sdf", "--garment", "upper", "--data", str(tmp_path / "nope"), "--steps", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nope" in err[0] and "not found" in err[0]
     bad = tmp_path / "ds" / "seq"
@@ -145,7 +145,7 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     (bad / "preprocess.json").write_text("{}")
     (bad / "sdf_samples.npz").write_bytes(b"")
     (bad / "garment.json").write_text("{not json")
-    assert main(["train", "sdf", "--garment", "upper", "--data", str(tmp_path / "ds"), "--steps", "1"]) == 1
+    assert main(["train", "sdf", "--garment", "upper", "--data", str(tmp_path / "ds"), "--steps", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "garment.json" in err[0]
     assert not any((tmp_path / "ds").glob("**/*.safetensors"))
