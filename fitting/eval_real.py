@@ -107,10 +107,9 @@ def fit_person(case: RealCase, person: int, variant: str, out_dir: Path, config,
         return json.loads(report.read_text())
     f = case.files
     keypoints = str(f["keypoints"]) if "keypoints" in f and not variant.endswith("no_keypoints") else None
-    multi = len(case.people) > 1 or case.split == "instances"
     try:
         inputs = read_inputs(str(f["seg"]), case.labels, str(f["photo"]) if "photo" in f else None,
-                             str(f["inst"]) if "inst" in f else None, person if multi else None, keypoints,
+                             str(f["inst"]) if "inst" in f else None, person, keypoints,
                              str(f["camera"]) if "camera" in f else None)
         run_fit(inputs, str(out_dir), config, show_progress=False, place_only=variant.startswith("placed"), **fit_kw)
     except Exception as e:  # noqa: BLE001 - a lost fit is recorded, the others still run
