@@ -397,6 +397,9 @@ class FitConfig:
         latent_candidates_per_family: the latent search also tries this many k-means centres of
             each garment family's training codes (:func:`candidate_latents`); 1: the family
             means only. (Default: 3)
+        latent_search_mc_resolution: marching-cubes grid of the latent search's candidate
+            meshes (they are only ranked; the fit re-extracts the chosen code at
+            ``fit_mc_resolution``); 0: the fit's grid. (Default: 65)
     """
 
     iters: int = 150
@@ -459,6 +462,7 @@ class FitConfig:
     crop_margin: float = 0.1
     part_keypoints: bool = True
     latent_candidates_per_family: int = 3
+    latent_search_mc_resolution: int = 65
 
     def __post_init__(self):
         if self.global_keypoints not in ("auto", "torso", "all"):
@@ -690,6 +694,9 @@ class Fitter:
         self.meshing = _meshing(config.mc_resolution)  # the final extraction
         # re-extractions while fitting: never finer than the final one
         self.fit_meshing = _meshing(min(config.fit_mc_resolution or config.mc_resolution, config.mc_resolution))
+        # the latent search only ranks candidates: a coarser grid, never finer than the fit's
+        self.search_meshing = _meshing(min(config.latent_search_mc_resolution or 10 ** 6,
+                                           self.fit_meshing.resolution))
         self._body_query = None
         self._smplicit = None  # garment_loss='smplicit': {garment: SmplicitTargets}, built on first use
         self._collider = self._make_collider()
@@ -872,7 +879,7 @@ class Fitter:
 
         def candidate_mesh(g: GarmentState, z: torch.Tensor):
             t = time.perf_counter()
-            mesh = g.model.canonical_mesh(z, self.fit_meshing)
+            mesh = g.model.canonical_mesh(z, self.search_meshing)
             self.timing["marching_cubes"] += time.perf_counter() - t
             if mesh.vertices.shape[0] == 0:
                 return None
