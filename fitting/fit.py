@@ -611,21 +611,36 @@ def default_camera(width: int, height: int) -> Camera:
     return Camera(f, f, width / 2, height / 2, width, height)
 
 
+HEAD_HEIGHT = 0.23  # metres, chin to crown with hair: sizes a person whose body the photo cuts or hides
+
+
 def initial_body(body: BodyModel, target: torch.Tensor, camera: Camera, init: dict | None = None,
-                 cut_below: bool = False, facing_away: bool = False) -> BodyParams:
+                 cut_below: bool = False, facing_away: bool = False, head: torch.Tensor | None = None) -> BodyParams:
     """Upright and facing the camera, placed and sized from the person's bounding box
-    (or ``init`` values where given): depth = f · 1.65 m / box height. ``cut_below``: the person
-    leaves the frame at the bottom, so the box holds the top of the body only: depth = f · 0.5 m /
-    box width (a trunk's width with the arms down), the head's top at the box's top.
+    (or ``init`` values where given): depth = f · 1.65 m / box height.
+
+    A box that holds only the top of the body (a table or the frame's edge hides the rest)
+    would put the body far too far away, so: with ``head`` ((H, W) bool, the face and hair),
+    when f · 0.23 m / head height is nearer than 1/1.5 of the box's depth, that is the depth;
+    else with ``cut_below`` (the person leaves the frame at the bottom) depth = f · 0.5 m / box
+    width (a trunk's width with the arms down). Either way the head's top goes to the box's top.
     ``facing_away``: the body starts with its back to the camera."""
     person = target.sum(-1) > 0.5
     ys, xs = torch.nonzero(person, as_tuple=True)
     h_px = float(ys.max() - ys.min() + 1)
     cy_px, cx_px = float(ys.float().mean()), float(xs.float().mean())
     depth = camera.fy * 1.65 / max(h_px, 1.0)
-    if cut_below:
+    truncated = None
+    if head is not None and int(head.sum()) >= 16:
+        hy = torch.nonzero(head.any(1)).flatten()
+        head_depth = camera.fy * HEAD_HEIGHT / float(hy[-1] - hy[0] + 1)
+        if head_depth < depth / 1.5:
+            truncated = head_depth
+    if truncated is None and cut_below:
         w_px = float(xs.max() - xs.min() + 1)
-        depth = min(depth, camera.fx * 0.5 / max(w_px, 1.0))
+        truncated = min(depth, camera.fx * 0.5 / max(w_px, 1.0))
+    if truncated is not None:
+        depth = truncated
         cy_px = float(ys.min()) + 0.5 * camera.fy * 1.65 / depth
     transl = torch.tensor([[(cx_px - camera.cx) * depth / camera.fx, (cy_px - camera.cy) * depth / camera.fy, depth]])
     pose = torch.zeros(1, body.num_joints, 3)
@@ -657,6 +672,8 @@ class Fitter:
         init: ``--body-init`` values.
         facing_away: the person shows their back to the camera (no face in the parse, or the
             left shoulder's keypoint left of the right one): the body starts turned so.
+        head: (H, W) bool face and hair pixels at the render resolution, or None: sizes a body
+            whose lower part the photo cuts or hides (:func:`initial_body`).
         known: (H, W) float, 1 where the target says something, 0 on unknown pixels (labels no
             model represents, pixels outside the photo): those pixels count in no loss term.
             None: every pixel is known.
@@ -665,7 +682,7 @@ class Fitter:
     def __init__(self, body: BodyModel, garments: dict[str, GarmentModel], target: torch.Tensor, camera: Camera,
                  config: FitConfig = FitConfig(), pose_prior=None, shape_prior=None, keypoints: Keypoints | None = None,
                  init: dict | None = None, optimise_focal: bool = False, device: str = "auto", progress=None,
-                 known: torch.Tensor | None = None, facing_away: bool = False):
+                 known: torch.Tensor | None = None, facing_away: bool = False, head: torch.Tensor | None = None):
         self.body, self.config, self.camera = body, config, camera
         self.target = target
         self.known = None if known is None or bool((known >= 1).all()) else known.to(target.dtype)
@@ -688,7 +705,8 @@ class Fitter:
         self._level_now = (self.renderer, self.target)
         extent = target if self.known is None else torch.cat([target, (1.0 - self.known)[..., None]], -1)
         self.facing_away = facing_away
-        self.params = initial_body(body, extent, camera, init, cut_below=self._cut_below(), facing_away=facing_away)
+        self.params = initial_body(body, extent, camera, init, cut_below=self._cut_below(), facing_away=facing_away,
+                                   head=head)
         self._init = init
         self.garments = {g: GarmentState(m, m.mean_latent.clone()) for g, m in garments.items()}
         self.meshing = _meshing(config.mc_resolution)  # the final extraction

@@ -31,6 +31,7 @@ class FitInputs:
     person: dict | None = None        # which person was chosen: {"id", "of", "split": "instances" | "automatic"}
     part_keypoints: object | None = None  # keypoints read off the part labels (fitting.part_keypoints)
     parts_face_away: bool = False     # the parse shows hair and no face (fitting.part_keypoints.faces_away)
+    head: np.ndarray | None = None    # (H, W) bool face and hair pixels of the person (None: no head labels)
 
 
 def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instances: str | None = None,
@@ -69,6 +70,10 @@ def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instan
 
     parts = keypoints_from_parts(np.where(lab > 0, ids, 0), lab, labels)
     away = faces_away(np.where(lab > 0, ids, 0), lab, labels)
+    from fitting.labels import HEAD_IDS
+
+    # hair and face (HEAD_IDS[1:]; a hat's height varies)
+    head = np.isin(ids, HEAD_IDS[labels][1:]) & (lab > 0) if HEAD_IDS[labels] else None
     photo = load_photo(image, size) if image else None
     kp = load_keypoints(keypoints, person_mask=lab > 0) if keypoints else None
     cam = None
@@ -84,7 +89,7 @@ def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instan
         bad = [g for g in chosen if g not in ("upper", "lower")]
         if bad or not chosen:
             raise ValueError(f"--garments must be auto, upper, lower or upper,lower; got {garments!r}")
-    return FitInputs(lab, photo, kp, cam, init, chosen, seg, fmt, chosen_person, parts, away)
+    return FitInputs(lab, photo, kp, cam, init, chosen, seg, fmt, chosen_person, parts, away, head)
 
 
 def split_label_map(ids: np.ndarray, labels: np.ndarray, convention: str, keypoints: str | None = None) -> np.ndarray:
@@ -136,9 +141,12 @@ def build_fitter(inputs: FitInputs, config=None, body_spec: str = "anny", device
         away = keypoints_facing_away(inputs.keypoints)
     else:
         away = config.part_keypoints and inputs.parts_face_away
+    head = None
+    if inputs.head is not None and inputs.head.any():
+        head = torch.from_numpy(resize_labels(crop.labels(inputs.head.astype(np.uint8)), config.resolution) == 1)
     fitter = Fitter(body, garment_models, target, cam, config, pose_prior, shape_prior, kp, inputs.body_init,
                     optimise_focal=inputs.camera is None, device=device, progress=progress,
-                    known=torch.from_numpy(known_mask(small)), facing_away=away)
+                    known=torch.from_numpy(known_mask(small)), facing_away=away, head=head)
     return fitter, cam, full_cam, crop
 
 

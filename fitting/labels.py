@@ -51,7 +51,7 @@ CONVENTIONS = {
 # source ids of a dress (mapped to upper, left out of the scores) and of the head (seeds of the
 # split of a label map into people: :mod:`fitting.people`)
 DRESS_IDS = {"cihp": (6,), "lip": (6,), "atr": (7,), "simple": ()}
-HEAD_IDS = {"cihp": (1, 2, 13), "lip": (1, 2, 13), "atr": (1, 2, 11), "simple": ()}
+HEAD_IDS = {"cihp": (1, 2, 13), "lip": (1, 2, 13), "atr": (1, 2, 11), "simple": ()}  # hat, hair, face
 
 
 def voc_palette(n: int = 256) -> np.ndarray:
