@@ -703,7 +703,8 @@ class Fitter:
         self.garment_level = self._level(gw, gh, config.garment_spp, device)[1:]
         self.fine_level = self._level(w, h, config.garment_spp, device)[1:] if config.fine_iters > 0 else self.garment_level
         self._level_now = (self.renderer, self.target)
-        extent = target if self.known is None else torch.cat([target, (1.0 - self.known)[..., None]], -1)
+        # the person's extent: hair counts (it is unknown to the loss), the photo's outside does not
+        extent = target if head is None else torch.cat([target, head.to(target.dtype)[..., None]], -1)
         self.facing_away = facing_away
         self.params = initial_body(body, extent, camera, init, cut_below=self._cut_below(), facing_away=facing_away,
                                    head=head)
