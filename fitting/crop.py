@@ -69,6 +69,37 @@ class Crop:
         return {"x0": self.x0, "y0": self.y0, "width": self.width, "height": self.height}
 
 
+def resample_window(window: np.ndarray, max_side: int) -> tuple[np.ndarray, np.ndarray]:
+    """(h, w) DIG labels of a window → ((H, W, 3) class masks, (H, W) known mask) for a render
+    whose longest side is at most ``max_side``.
+
+    A larger window is area-averaged (soft masks at the boundaries, as a render's coverage); a
+    smaller one is enlarged by the largest whole factor k with k · side <= max_side, each pixel
+    a k × k block. Why whole factors: nearest-neighbour resampling by a fraction such as 1.03
+    shifts edges by up to half a pixel, and a thin arm's IoU drops by 0.03 against a render of
+    the true body."""
+    import cv2
+
+    from fitting.labels import known_mask, one_hot
+
+    h, w = window.shape
+    masks, known = one_hot(window), known_mask(window)
+    longest = max(h, w)
+    if longest > max_side:
+        s = max_side / longest
+        size = (max(1, round(w * s)), max(1, round(h * s)))
+        masks = cv2.resize(masks, size, interpolation=cv2.INTER_AREA)
+        known = cv2.resize(known, size, interpolation=cv2.INTER_AREA)
+        if masks.ndim == 2:  # cv2 drops a channel axis of size 1
+            masks = masks[..., None]
+        return np.ascontiguousarray(masks), np.ascontiguousarray(known)
+    k = max(1, max_side // longest)
+    if k > 1:
+        masks = np.repeat(np.repeat(masks, k, 0), k, 1)
+        known = np.repeat(np.repeat(known, k, 0), k, 1)
+    return masks, known
+
+
 def person_crop(labels: np.ndarray, margin: float = 0.1) -> Crop:
     """The window around every non-background pixel of ``labels`` (unknown ones included: hair and
     hats are part of the person's extent), widened by ``margin`` × the box's longer side on every

@@ -191,7 +191,9 @@ class FitConfig:
     """Args:
         iters: total Adam iterations, split over the stages by ``stage_fractions``. (Default: 150)
         stage_fractions: share of ``global``, ``body``, ``garments``. (Default: (0.2, 0.35, 0.45))
-        resolution: longest side of the rendered masks (the target is resampled). (Default: 256)
+        resolution: the most pixels of the rendered masks' longest side: a larger window is
+            area-averaged down to it, a smaller one enlarged by the largest whole factor that
+            fits (:func:`fitting.crop.resample_window`). (Default: 256)
         spp: samples per pixel of the differentiable render. (Default: 4)
         grad_spp: samples per pixel of its gradient pass (the silhouette samples; see
             :class:`fitting.render.MaskRenderer`), 0: as the primal render (``spp``, ``garment_spp``).

@@ -111,10 +111,9 @@ def build_fitter(inputs: FitInputs, config=None, body_spec: str = "anny", device
 
     from dig_models.body import load_body_model
     from dig_models.garment_model import load_garment_model
-    from fitting.crop import person_crop
-    from fitting.fit import FitConfig, Fitter, default_camera, resize_labels
+    from fitting.crop import person_crop, resample_window
+    from fitting.fit import FitConfig, Fitter, default_camera
     from fitting.inputs import Keypoints
-    from fitting.labels import known_mask, one_hot
     from fitting.part_keypoints import keypoints_facing_away
 
     config = config or FitConfig()
@@ -129,10 +128,10 @@ def build_fitter(inputs: FitInputs, config=None, body_spec: str = "anny", device
         pose_prior, shape_prior = load_pose_prior(path=prior_file(config.pose_prior)), ShapePrior()
     full_cam = inputs.camera or default_camera(w, h)
     crop = person_crop(inputs.labels, config.crop_margin)
-    small = resize_labels(crop.labels(inputs.labels), config.resolution)
-    sh, sw = small.shape
+    masks, known = resample_window(crop.labels(inputs.labels), config.resolution)
+    sh, sw = known.shape
     cam = crop.camera(full_cam).resized(sw, sh)
-    target = torch.from_numpy(one_hot(small))
+    target = torch.from_numpy(masks)
     kp = None
     k = inputs.keypoints if inputs.keypoints is not None else (inputs.part_keypoints if config.part_keypoints else None)
     if k is not None:
@@ -143,10 +142,11 @@ def build_fitter(inputs: FitInputs, config=None, body_spec: str = "anny", device
         away = config.part_keypoints and inputs.parts_face_away
     head = None
     if inputs.head is not None and inputs.head.any():
-        head = torch.from_numpy(resize_labels(crop.labels(inputs.head.astype(np.uint8)), config.resolution) == 1)
+        head = torch.from_numpy(resample_window(crop.labels(inputs.head.astype(np.uint8)), config.resolution)[0][..., 0]
+                                > 0.5)  # label 1 is channel 0 of the masks
     fitter = Fitter(body, garment_models, target, cam, config, pose_prior, shape_prior, kp, inputs.body_init,
                     optimise_focal=inputs.camera is None, device=device, progress=progress,
-                    known=torch.from_numpy(known_mask(small)), facing_away=away, head=head)
+                    known=torch.from_numpy(known), facing_away=away, head=head)
     return fitter, cam, full_cam, crop
 
 
