@@ -624,8 +624,9 @@ def initial_body(body: BodyModel, target: torch.Tensor, camera: Camera, init: di
     A box that holds only the top of the body (a table or the frame's edge hides the rest)
     would put the body far too far away, so: with ``head`` ((H, W) bool, the face and hair),
     when f · 0.23 m / head height is nearer than 1/1.5 of the box's depth, that is the depth;
-    else with ``cut_below`` (the person leaves the frame at the bottom) depth = f · 0.5 m / box
-    width (a trunk's width with the arms down). Either way the head's top goes to the box's top.
+    else with ``cut_below`` (the person leaves the frame at the bottom, not at the top), when
+    f · 0.5 m / box width (a trunk's width with the arms down) is that much nearer, that. Either
+    way the head's top goes to the box's top.
     ``facing_away``: the body starts with its back to the camera."""
     person = target.sum(-1) > 0.5
     ys, xs = torch.nonzero(person, as_tuple=True)
@@ -640,7 +641,8 @@ def initial_body(body: BodyModel, target: torch.Tensor, camera: Camera, init: di
             truncated = head_depth
     if truncated is None and cut_below:
         w_px = float(xs.max() - xs.min() + 1)
-        truncated = min(depth, camera.fx * 0.5 / max(w_px, 1.0))
+        if camera.fx * 0.5 / max(w_px, 1.0) < depth / 1.5:
+            truncated = camera.fx * 0.5 / max(w_px, 1.0)
     if truncated is not None:
         depth = truncated
         cy_px = float(ys.min()) + 0.5 * camera.fy * 1.65 / depth
@@ -773,17 +775,24 @@ class Fitter:
         return cam, MaskRenderer(cam, num_classes=3, spp=spp, device=device, grad_spp=self.config.grad_spp), target
 
     def _cut_below(self) -> bool:
-        """Whether the person's lowest pixels touch unknown ones below them (the photo's border)."""
-        if self.known is None:
-            return False
+        """Whether the person leaves the frame at the bottom and not at the top: their lowest
+        pixels touch unknown ones below (the photo's border), their highest ones do not."""
+        return self._cut(-1) and not self._cut(0)
+
+    def _cut(self, end: int) -> bool:
+        """Whether the person's lowest (``end`` = -1) or highest (0) row of pixels touches the
+        render's edge or unknown pixels beyond it."""
         person = self.target.sum(-1) > 0.5
         rows = torch.nonzero(person.any(1)).flatten()
         if len(rows) == 0:
             return False
-        y = int(rows[-1])
-        if y + 1 >= person.shape[0]:  # the render's own edge
+        y = int(rows[end])
+        beyond = y + 1 if end == -1 else y - 1
+        if not 0 <= beyond < person.shape[0]:
             return True
-        return bool((person[y] & (self.known[y + 1] < 0.5)).sum() > 0.5 * person[y].sum())
+        if self.known is None:
+            return False
+        return bool((person[y] & (self.known[beyond] < 0.5)).sum() > 0.5 * person[y].sum())
 
     def known_masks(self, masks: torch.Tensor) -> torch.Tensor:
         """(h, w, C) rendered masks with the unknown pixels zeroed (the target is zero there too),
