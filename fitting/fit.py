@@ -621,12 +621,13 @@ def initial_body(body: BodyModel, target: torch.Tensor, camera: Camera, init: di
     """Upright and facing the camera, placed and sized from the person's bounding box
     (or ``init`` values where given): depth = f · 1.65 m / box height.
 
-    A box that holds only the top of the body (a table or the frame's edge hides the rest)
-    would put the body far too far away, so: with ``head`` ((H, W) bool, the face and hair),
-    when f · 0.23 m / head height is nearer than 1/1.5 of the box's depth, that is the depth;
-    else with ``cut_below`` (the person leaves the frame at the bottom, not at the top), when
-    f · 0.5 m / box width (a trunk's width with the arms down) is that much nearer, that. Either
-    way the head's top goes to the box's top.
+    When the person leaves the frame at the bottom (``cut_below``; not at the top), the box
+    holds only the top of the body and would put it far too far away, so: with ``head``
+    ((H, W) bool, the face and hair), when f · 0.23 m / head height is nearer than 1/1.5 of the
+    box's depth, that is the depth; else when f · 0.5 m / box width (a trunk's width with the
+    arms down) is that much nearer, that. Either way the head's top goes to the box's top. A
+    body hidden inside the photo (behind a table) keeps the box's depth: there the silhouette
+    says background below it.
     ``facing_away``: the body starts with its back to the camera."""
     person = target.sum(-1) > 0.5
     ys, xs = torch.nonzero(person, as_tuple=True)
@@ -634,7 +635,7 @@ def initial_body(body: BodyModel, target: torch.Tensor, camera: Camera, init: di
     cy_px, cx_px = float(ys.float().mean()), float(xs.float().mean())
     depth = camera.fy * 1.65 / max(h_px, 1.0)
     truncated = None
-    if head is not None and int(head.sum()) >= 16:
+    if cut_below and head is not None and int(head.sum()) >= 16:
         hy = torch.nonzero(head.any(1)).flatten()
         head_depth = camera.fy * HEAD_HEIGHT / float(hy[-1] - hy[0] + 1)
         if head_depth < depth / 1.5:

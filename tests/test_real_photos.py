@@ -284,24 +284,28 @@ def test_a_body_facing_away_starts_with_its_back_to_the_camera(anny_body):
     assert keypoints_facing_away(Keypoints(front.xy[::-1].copy(), np.ones(2), front.joints))
 
 
-def test_a_body_hidden_below_the_chest_is_sized_from_its_head(anny_body):
-    """A box that holds only a head and shoulders (a table hides the rest) places the body at the
-    depth its head's height gives (f · 0.23 m / head pixels), not 3× farther from the box."""
+def test_a_body_cut_below_the_chest_is_sized_from_its_head(anny_body):
+    """A box that holds only a head and shoulders (the frame ends below them) places the body at
+    the depth its head's height gives (f · 0.23 m / head pixels), not 3× farther from the box;
+    hidden inside the photo (not cut), it keeps the box's depth."""
     from fitting.fit import HEAD_HEIGHT, initial_body
 
     cam = Camera(500.0, 500.0, 64.0, 64.0, 128, 128)
     target = torch.zeros(128, 128, 3)
-    target[20:120, 30:100, 1] = 1.0           # shoulders and chest, cut by a table at row 120
+    target[20:120, 30:100, 1] = 1.0           # shoulders and chest, cut at row 120
     head = torch.zeros(128, 128, dtype=torch.bool)
     head[20:50, 50:80] = True                 # 30 px of head
     target[20:50, 50:80, 0] = 1.0
     full = initial_body(anny_body, target, cam)
-    sized = initial_body(anny_body, target, cam, head=head)
+    sized = initial_body(anny_body, target, cam, head=head, cut_below=True)
     assert float(full.transl[0, 2]) == pytest.approx(500.0 * 1.65 / 100, rel=1e-6)
     assert float(sized.transl[0, 2]) == pytest.approx(500.0 * HEAD_HEIGHT / 30, rel=1e-6)
+    hidden = initial_body(anny_body, target, cam, head=head)  # e.g. behind a table: the box's depth
+    assert float(hidden.transl[0, 2]) == pytest.approx(500.0 * 1.65 / 100, rel=1e-6)
     # a whole standing person (head 1/7 of the box) keeps the box's depth
     tall = torch.zeros(128, 128, 3)
     tall[10:115, 50:80, 0] = 1.0
     small_head = torch.zeros(128, 128, dtype=torch.bool)
     small_head[10:25, 58:72] = True
-    assert float(initial_body(anny_body, tall, cam, head=small_head).transl[0, 2]) == pytest.approx(500.0 * 1.65 / 105)
+    assert float(initial_body(anny_body, tall, cam, head=small_head, cut_below=True).transl[0, 2]) == \
+        pytest.approx(500.0 * 1.65 / 105)
