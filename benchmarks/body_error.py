@@ -1,17 +1,12 @@
 """Where a fit's body error comes from: centred MVE of the ``ours`` fits of an eval-synthetic
 folder, and the same with the true shape β or the true pose θ put in place of the fitted one.
 
-    .venv/bin/python benchmarks/body_error.py out/eval_s12b [--variant ours]
+    .venv/bin/python benchmarks/body_error.py EVAL_SYNTHETIC_DIR [--variant ours]
 
-Session 13 on out/eval_s12b (20 items): centred MVE 50.3 mm; with the true β 44.6 mm; with the
-true θ (and translation) 18.6 mm. The pose, not the shape, is what the one-view fit gets wrong,
-at a body IoU of ~0.93 with exact 2D keypoints: out-of-plane limb and torso rotations.
-
-It also prints, per item and as means, the error of the global orientation (degrees) of the
-pelvis, the head and the feet, and the pelvis' signed turn about the camera's vertical (yaw).
-Session 14: out/eval_s14 (session 13's code) ``--variant ours`` head 12.6°, feet 8.2 / 6.1°;
-out/eval_s14_ours_final (session 14) head 2.6°, feet 4.4 / 4.8° (the face and foot keypoints);
-``--variant ours_no_init`` on out/eval_s14: pelvis yaw 9.5–31.4° either way (mean 20.6°).
+Why: it separates the shape's share of the body error from the pose's (figures:
+``docs/results.md``). It also prints, per item and as means, the error of the global
+orientation (degrees) of the pelvis, the head and the feet, and the pelvis' signed turn about
+the camera's vertical (yaw).
 """
 from __future__ import annotations
 

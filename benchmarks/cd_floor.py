@@ -11,7 +11,7 @@ the same models, so it is the floor under the rows of the eval's table:
 * ``closest``: SMPLicit's draping (closest-body-vertex skinning, no collision step), starting
   from the ``smplicit`` fit's z: the floor of the ``smplicit`` and ``baseline`` rows.
 
-    .venv/bin/python benchmarks/cd_floor.py out/eval_s19_gt [--iters 300] [--items 0,3] [--skinning both]
+    .venv/bin/python benchmarks/cd_floor.py OUT_OF_DIG_EVAL_SYNTHETIC [--iters 300] [--items 0,3] [--skinning both]
 
 Prints per item and in the mean the image fit's CD and the oracle's, and the ratio of the
 SMPLicit row to each of ours (the issue's target is ``smplicit`` CD / ``ours_gt_body`` CD ≥ 4);

@@ -10,9 +10,7 @@ counts, not single items.
 
 The last line per variant keeps, item by item, the fit (A's or B's) with the lower final total
 loss (``report.json`` ``final_losses``) and gives its mean centred MVE: what choosing between the
-two settings per image by the loss alone would reach. Session 17: angles against latent
-(out/eval_s17_angles, out/eval_s17_latent, ours_no_init) 72.0 mm; angles against a second angles
-run 85.7 mm.
+two settings per image by the loss alone would reach (figures: ``docs/results.md``).
 """
 from __future__ import annotations
 

@@ -7,7 +7,8 @@ ground-truth templates draped on recorded frames by variants that swap the learn
 
 ``easy``: the TEST EASY frames (last 10 % of train sequences); ``train``: frames the deform
 model trained on; ``hard``: the test_hard sequences. The ``simulation`` row is the recorded
-garments' own IR. Session 3 used it to find that Δx_θ, not Δx_β, adds the interpenetration.
+garments' own IR; it tells which part of the draping (Δx_β, Δx_θ, the collision step) adds
+interpenetration.
 """
 from __future__ import annotations
 
