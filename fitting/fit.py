@@ -1406,7 +1406,7 @@ class Fitter:
     def _record_stage_iou(self) -> None:
         """Hard IoU per class of the stage's last render (before its last step) against the target
         at that render's resolution: where a fit lost, per stage, in report.json."""
-        last = getattr(self, "_last_render", None)
+        last = self._last_render
         if last is None:
             return
         stage, masks = last

@@ -41,7 +41,8 @@ def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instan
     from fitting.camera import load_camera
     from fitting.inputs import (garments_present, load_body_init, load_instances, load_keypoints,
                                 load_label_ids, load_photo, select_person)
-    from fitting.labels import to_dig_labels
+    from fitting.labels import HEAD_IDS, to_dig_labels
+    from fitting.part_keypoints import faces_away, keypoints_from_parts
 
     ids, fmt = load_label_ids(seg, labels)
     lab = to_dig_labels(ids, labels, source=seg)
@@ -66,12 +67,8 @@ def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instan
         chosen_person = {"id": int(pid), "of": len(present), "split": split}
     else:
         lab = select_person(lab, None, None, seg)
-    from fitting.part_keypoints import faces_away, keypoints_from_parts
-
     parts = keypoints_from_parts(np.where(lab > 0, ids, 0), lab, labels)
     away = faces_away(np.where(lab > 0, ids, 0), lab, labels)
-    from fitting.labels import HEAD_IDS
-
     # hair and face (HEAD_IDS[1:]; a hat's height varies)
     head = np.isin(ids, HEAD_IDS[labels][1:]) & (lab > 0) if HEAD_IDS[labels] else None
     photo = load_photo(image, size) if image else None
