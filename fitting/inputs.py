@@ -39,7 +39,7 @@ def _read_image(path: Path, what: str):
         with Image.open(path) as im:
             im.load()
             return im.copy()
-    except (UnidentifiedImageError, OSError, SyntaxError) as e:
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
         raise ValueError(f"{path}: unreadable or truncated {what} ({e})") from None
 
 

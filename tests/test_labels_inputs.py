@@ -113,3 +113,10 @@ def test_keypoints_camera_and_body_init(tmp_path):
     init.write_text(json.dumps({"body": {"transl": [0, 0, 3], "pose": [[0, 0, 0]] * 31}}))
     d = load_body_init(init)
     assert d["transl"].tolist() == [0, 0, 3] and d["pose"].shape == (31, 3)
+
+
+def test_a_truncated_header_names_the_file(tmp_path):
+    bad = tmp_path / "seg.png"
+    bad.write_bytes(b"P6\n")  # PIL raises ValueError for this header, not OSError
+    with pytest.raises(ValueError, match=r"seg\.png: unreadable or truncated label map"):
+        load_label_map(bad)
