@@ -21,133 +21,27 @@ COCO-WholeBody regressor, :meth:`dig_models.body.base.BodyModel.points`): the he
 feet's orientation, which joints alone leave free (the head and the feet hold half of Anny's
 vertices).
 
-Without a body initialisation (what a user with a photo, its label map and OpenPose keypoints
-runs), session 13's fit started every limb from the rest pose and fitted the root to all
-keypoints at once: on the 20 items of ``dig eval-synthetic --variants ours_no_init`` the centred
-body MVE was 189 mm (IoU 0.850 / 0.813), against 50 mm from the perturbed initialisation —
-pelvises turned 10–31° about the vertical (``benchmarks/body_error.py out/eval_s14 --variant
-ours_no_init``; the arms' keypoints pulled the root while the arms were still at the sides), thighs twisted or raised away from the camera instead of towards it.
-See fitting/eval_synthetic.py for the figures with the trunk-only global stage, the lifted
-limbs and the flips.
-
 Garments are re-extracted by marching cubes every ``reextract_every`` iterations of the
 garment stage; between re-extractions, the vertices carry ∂x/∂z = −n ∂f/∂z
 (:func:`dig_models.meshing.differentiable_surface`) and follow z to first order,
 x − n (f(x, z) − f(x, z_e)) (``surface_tracking``), and the per-point skinning inputs are
 cached (:class:`dig_models.skinning.DrapeInputs`), so an iteration costs one body pass,
 one render and its backward, and one SDF pass over the garment vertices. Without the
-tracking the mesh stood still for 10 Adam steps and the loss only moved at re-extractions, in
-jumps: on a deep-squat shorts item the fit ended on a jump up (IoU 0.57 against 0.86 with it).
-Over the 20 items of ``dig eval-synthetic --n 20 --variants ours_gt_body [--no-surface-tracking]``
-(session 6, shipped weights), mean IoU went 0.883 → 0.887 (upper) and 0.851 → 0.898 (lower), CD 7.85 → 7.76 and
-9.09 → 6.05 ×1e-4.
+tracking the mesh would stand still between re-extractions and the loss move in jumps.
 
-Speed (``dig fit`` of ``examples/tshirt_trousers``, 256², body + two garments, 150
-iterations, this project's 2-core CPU machine while other jobs ran on it; seconds vary by
-±25 % with that load, and IoUs by ±0.05 between runs because drjit's scatter-add order is not
-deterministic):
+Latent search (``latent_search``): the soft IoU has local minima in z (from the mean code a
+pair of trousers can stop at 3/4 length: a longer leg pays off only once it reaches the
+ankle), so the garment stage starts each z from the best of a few candidate codes
+(:func:`candidate_latents`), one render each. Without a search, every garment starts at the
+mean code, as in the paper.
 
-| | before | after (loaded) | session 3, idle | session 6, idle | session 8, idle | session 10, idle | session 11, idle | session 12, idle | session 14, idle | session 15, idle |
-|---|---|---|---|---|---|---|---|---|---|---|
-| total | 370 s | 61–77 s | 53.2 s | 46.6 s | 60.3 s | 51.2 s | 67.3 s | 52.6 s | 66.5 s | 58.8 s |
-| global / body / garments stages | 16 / 29 / 314 | 6–7 / 6–13 / 42–46 | 4.4 / 7.1 / 35.7 | 3.4 / 6.2 / 32.6 | 4.5 / 8.2 / 41.3 | 4.0 / 8.5 / 34.9 | 5.0 / 9.3 / 46.0 | 2.8 / 5.1 / 38.1 | 3.6 / 7.5 / 47.9 | 3.8 / 8.7 / 39.7 |
-| marching cubes / skinning MLPs / SDF | 61 / 38 / 33 | 9–10 / 11–15 / 0.6–0.8 | 8.2 / 8.9 / 0.6 | 8.1 / 6.2 / 2.4 | 11.0 / 8.0 / 3.0 | 7.9 / 4.5 / 2.6 | 11.6 / 5.3 / 3.6 | 12.3 / 5.5 / 3.3 | 14.3 / 6.6 / 3.8 | 8.0 / 6.2 / 3.5 |
-| render / backward / collision step | 32 / 154 / – | 10–14 / 23–30 / – | 7.2 / 18.5 / 0.9 | 6.6 / 15.2 / 0.8 | 8.4 / 18.8 / 1.0 | 7.6 / 19.0 / 0.9 | 9.0 / 24.7 / 1.7 | 7.7 / 14.0 / 1.5 | 9.3 / 19.6 / 1.8 | 9.9 / 19.0 / 1.6 |
-
-(The idle columns are ``benchmarks/fit.py --repeats 3``, median, on the example remade in
-session 3 with nothing else running; the closest-vertex baseline took 60.3 s, 46.2 s, 64.6 s
-and 46.7 s in the same runs; sessions 4, 5 and 7 measured 45.9, 47.6 and 50.4 s (git history
-has their rows). Session 8 changed only the weights (Δx_θ a mean of two networks; the
-session-7 single network, benchmarked right after it, took 64.1 s, so the second network's
-cost is inside the noise), and both methods got slower: the difference is the machine's, not
-the fit's. Session 10 flushes denormals (``flush_denormals``); after it decayed the garment stage's
-step sizes (``garment_lr_final`` 0.1) the fit took 47.5 s (IoU body / upper / lower 0.81 / 0.83 / 0.95,
-against 0.77 / 0.83 / 0.95 before). In the same session, with
-``--set flush_denormals=False`` the fit took 56.6 s (skinning MLPs 5.8 s, marching cubes
-8.9 s). Session 11 ran on a slower machine: session 10's code (commit c71b58a) took 64.4 s there
-(47.5 s on session 10's), the closest-vertex baseline 61.7 s (46.7 s); its own column adds the
-union-volume collision step on the written meshes (collision 1.0 → 1.7 s) and the wide keypoint
-start (no cost). Session 12's column is the median of 3 fits run interleaved with 3 of session
-11's code (commit cdb875a, a worktree beside): 52.6 s against 56.2 s (48.9 / 52.6 / 62.5 against
-55.5 / 56.2 / 67.7 s pair by pair, ratio 0.88–0.94; the machine's speed drifted by ±15 % over the
-session, the same code took 56–71 s), from the gradient pass's one silhouette sample per pixel
-(``grad_spp``: backward 20.6 → 14.0 s, global + body stages 11.5 → 7.9 s); IoU body / upper / lower
-0.810 / 0.815 / 0.943 (session 11's code 0.805 / 0.816 / 0.946). Rendering the garments
-two-sided while fitting would add ~75 ms per render and backward (``two_sided_garments``). Session 14's column is the median of 4 fits interleaved with 5 of session 13's code (commit
-ea6ec97, a worktree; 59.6 s on this day's machine, 52.6 s in session 13): 66.5 s (67.9 / 70.1 /
-62.6 / 65.0 against 65.3 / 59.6 / 55.9 / 57.6 / 64.5). The limb lifting and flips cost ~1.1 s
-(``limb_flips_s`` 0.9); the rest is the garment stage on the larger garments this fit ends with
-(in one fit of each, the latent search chose another upper candidate and the final meshes had
-16.4k / 28.7k vertices against 14.9k / 26.1k): with ``--set lift_limbs=False --set limb_flip_at=0 --set
-global_keypoints=all`` the same code took 62.5 s beside session 13's 64.5 s. The face and foot
-landmarks cost nothing measurable. Session 15's column is the median of 3 fits interleaved with 3
-of session 14's code (commit bd96bb3, a worktree): 58.8 s (56.2 / 58.8 / 61.5 against 64.6 / 67.3 /
-61.8 s, ratio 0.87–0.99; with the hinged lifting and ``w_facing`` added later, one more pair gave
-57.0 against 69.4 s), from the narrow band's level schedule (:meth:`MeshingConfig.levels`: 97³
-in steps 13 → 25 → 49 → 97 instead of 17 → 33 → 97, band 1.25 instead of 1.5 spacings, the MLP
-in chunks of 4,096 points instead of 65,536): marching cubes 14.5 → 8.0 s, the same meshes (every
-grid sign equal to the dense grid's on the shipped SDFs); IoU body / upper / lower 0.81 / 0.85 /
-0.93 (session 14's code 0.80 / 0.84 / 0.92 in the same runs). The ghost-free session-4 SDFs give smaller shells, the likely reason for the faster
-extractions. Session 5 adds the latent search, 3.1–3.3 s, whose marching cubes and renders
-are in those rows too. Session 6's surface tracking evaluates f at every garment vertex in the
-forward pass: SDF 0.4 → 2.4 s. Session 17 runs the body stage twice without an initial pose
-(``pose_space='best'``): 3 fits interleaved with 3 of session 16's code (commit 234aafb, a
-worktree) took 61.1 / 43.6 / 50.8 s against 46.3 / 43.3 / 37.8 s, median 50.8 against 43.3 s;
-the body stage 15.6 / 11.2 / 12.3 s against 7.1 / 5.8 / 6.5 s; IoU mean 0.883 / 0.883 / 0.891
-against 0.862 / 0.868 / 0.859. Session 18 tried adding each branch's latent search and first 20 garment
-iterations (``best_probe_iters``): 3 fits interleaved with 3 of session 17's code (commit 2c445ee)
-took 58.9 / 56.9 / 58.8 s against 48.9 / 52.4 / 43.4 s, median 58.8 against 48.9 s; the garment
-stage (the probes included) 36.4 / 36.5 / 37.7 s against 26.8 / 31.4 / 24.8 s; IoU mean 0.869 /
-0.885 / 0.892 against 0.877 / 0.888 / 0.882; their gain was within the noise, so the default
-stays 0. Later that session, on the same machine become faster, session 17's code and the
-default of this one took 32.0 / 32.0 / 35.2 s against 34.9 / 35.3 / 32.6 s, interleaved, the
-slower of each pair the one run first.)
-
-What did it, largest first: torch on one thread while fitting (``torch_threads``; two
-OpenMP threads beside drjit's pool made a garment iteration 4× slower); the garment SDF
-evaluated lazily in the backward pass at silhouette vertices only (:func:`lazy_surface`; since
-session 6 only with ``surface_tracking=False``);
-the garment stage at 192² with 2 spp and its last 10 iterations at full resolution;
-re-extraction every 10 iterations at 97³ with 6,000 faces; denormal floats flushed to zero
-(a sixth of w(x)'s softmax outputs are denormal; −10 % idle, −20 % on a loaded machine); model
-weights frozen. Tried and not kept: decimating the rendered body (27k → 8k triangles saved
-20 ms per iteration, body IoU fidelity 0.991); 2 torch threads for the extractions (slower inside a fit: 45 s instead of 20 s of
-marching cubes + skinning), 1 drjit thread (no gain), spp 2 in the global/body stages (no
-gain), 1 spp in the garment stage (the backward 33 → 32 s at 256² vs 2 spp at 192², and a
-noisier body IoU). A render's fixed cost is Mitsuba's scene update after new vertex
-positions, ~1.5 µs per triangle (~75 ms for body + garments), whatever the resolution.
-
-Latent search (``latent_search``): the soft IoU has local minima in z. From the mean code a
-pair of trousers stopped at 3/4 length (a longer leg pays off only once it reaches the ankle),
-and the mean of shorts and trousers lies between the two. So the garment stage starts each z
-from the best of the mean code and each family's mean code (t-shirt, long sleeve, tank;
-trousers, shorts), one render each with the closest-vertex skinning (3.1–3.4 s per fit;
-scoring with the learned skinning ranked the candidates the same on the one item compared). With the GT body fixed on the 10 items
-of ``dig eval-synthetic --n 10 --variants ours_gt_body [--no-latent-search]`` (session-4
-weights), lower CD fell from 16.5 to 7.3 ×1e-4 and
-IoU rose from 0.74 to 0.77 (trousers 0.62 → 0.76 and 0.62 → 0.70); upper stayed within
-run-to-run noise (CD 8.3 → 8.8, IoU 0.81 → 0.80). On the README example lower IoU went from
-0.745 to 0.911. The closest-vertex baseline of eval-synthetic uses the same search and gains
-even more: its lower CD was 43.5 without it (session 4, ``--n 10``) and is 9.0 with it
-(session 5, ``--n 20``, new SDFs), against ours 16.5 and 8.9. Session 3 tried this with SDFs
-that had ghost sleeves and legs, and every candidate scored alike. Without a search, every
-garment starts at the mean code, as in the paper.
-
-Interpenetration: the learned draping alone leaves garments partly inside the body (its
-Δx_θ is one field per garment class, and wrong for an unseen garment or pose), and the
-garment is a ~2 cm shell (|f| − ε) whose inner sheet lies inside wherever the garment is
-within ~2 cm of the skin. So the garment stage drapes and then applies the collision step
-(:mod:`dig_models.collision`, ``collision_margin``): every garment vertex inside the fitted
-body or within 4 mm of it is pushed out along the closest body triangle's normal,
+Interpenetration: the learned draping alone leaves garments partly inside the body (Δx_θ is
+one field per garment class), and the garment is a ~2 cm shell whose inner sheet lies inside
+wherever the garment is near the skin. So the garment stage drapes and then applies the
+collision step (:mod:`dig_models.collision`, ``collision_margin``): every garment vertex inside
+the fitted body or within 4 mm of it is pushed out along the closest body triangle's normal,
 differentiably, in every iteration; the meshes written out get the union-volume version
-(``collision_union``, :meth:`BodyCollider.push_union`: the IR metric's winding-number inside
-test, out through body faces not buried in another part, plus a pass lifting long faces whose
-centroid dips into the skin). On the shipped example
-(a held-out t-shirt, session-3 weights) IR upper is 0.09 % with it and 37.3 % without it,
-with upper/lower IoUs within 0.01 but body IoU 0.645 against 0.727 (one pair of loaded
-runs: the pushed sleeves cover more of the arms), for 1–2 s per fit (0.9 s on an idle
-machine). The older penalty (``w_interpenetration``, off by default) trades IoU for IR: w 0.3
-with a 2.5 cm margin gave IR 2.3 / 3.1 %, but upper/lower IoU fell by ~0.05.
+(``collision_union``, :meth:`BodyCollider.push_union`).
 
 Camera: world = camera frame (OpenCV axes). The body model's y-up frame is brought into it
 by the global orientation, initialised to a half turn about x (upright, facing the camera).
