@@ -48,7 +48,7 @@ def main() -> None:
 
     import torch
 
-    from data.mesh_queries import MeshQuery, interpenetration_ratio
+    from dig_models.geometry.mesh_queries import MeshQuery, interpenetration_ratio
     from dig_models.body import load_body_model
     from dig_models.collision import push_out
     from dig_models.garment_model import load_skinning, weights_dir

@@ -177,7 +177,7 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
     import newton
     import warp as wp
 
-    from data.mesh_queries import MeshQuery
+    from dig_models.geometry.mesh_queries import MeshQuery
 
     T = int(poses.shape[0])
     b0 = torch.zeros_like(betas.float()) if start_betas is None else torch.as_tensor(start_betas).float()

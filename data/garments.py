@@ -309,7 +309,7 @@ def cut_field(p: np.ndarray, params: GarmentParams, body: CanonicalBody) -> np.n
 def _offset_shell(params: GarmentParams, body: CanonicalBody, cfg: GeneratorConfig) -> tuple[np.ndarray, np.ndarray]:
     from skimage.measure import marching_cubes
 
-    from data.mesh_queries import MeshQuery
+    from dig_models.geometry.mesh_queries import MeshQuery
 
     level = params.gap + params.looseness
     if params.garment_class == "upper":
@@ -353,7 +353,7 @@ def make_garment(params: GarmentParams, cfg: GeneratorConfig = GeneratorConfig()
     Raises:
         RuntimeError when the result does not have the family's number of openings or is inside the body.
     """
-    from data.mesh_queries import MeshQuery
+    from dig_models.geometry.mesh_queries import MeshQuery
 
     body = body or canonical_body()
     v, f = _offset_shell(params, body, cfg)

@@ -112,7 +112,7 @@ def preprocess_sequence(seq: Path, opts: dict) -> dict:
     import numpy as np
 
     from data.cloth3d import read_obj
-    from data.mesh_queries import MeshQuery
+    from dig_models.geometry.mesh_queries import MeshQuery
     from data.sdf_samples import SdfSampleConfig, preprocess_garment, save_samples
     from data.skin_targets import SkinTargetConfig, garment_skin_points, skinning_targets
     from dig_models.garment_space import denormalize

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data.mesh_queries import MeshQuery, face_areas, interpenetration_ratio, vertex_normals
+from dig_models.geometry.mesh_queries import MeshQuery, face_areas, interpenetration_ratio, vertex_normals
 from dig_models.garment_space import check_fits, garment_space, normalize
 
 

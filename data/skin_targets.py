@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from data.mesh_queries import MeshQuery
+from dig_models.geometry.mesh_queries import MeshQuery
 
 
 @dataclass(frozen=True)

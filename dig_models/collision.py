@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import torch
 
-from data.mesh_queries import MeshQuery, vertex_normals
+from dig_models.geometry.mesh_queries import MeshQuery, vertex_normals
 
 DEFAULT_MARGIN = 0.004  # metres: a face centroid between two pushed vertices stays outside on curved skin
 FACE_PUSH_DEPTH = 0.01  # metres: deeper face centroids are faces bridging overlapping parts; left alone

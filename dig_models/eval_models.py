@@ -79,7 +79,7 @@ def recon_table(garment_class: str, data_dir: Path, weights: Path, runs: Path, b
     """{row: {'CD', 'NC', 'IR', 'garments'}} of the reconstruction table."""
     from tqdm import tqdm
 
-    from data.mesh_queries import MeshQuery, interpenetration_ratio
+    from dig_models.geometry.mesh_queries import MeshQuery, interpenetration_ratio
     from dig_models.garment_model import load_sdf
     from dig_models.metrics import chamfer_distance, normal_consistency
 
@@ -174,7 +174,7 @@ def deform_table(garment_class: str, seqs: list[dict], split: str, methods: dict
     ``ground_truth`` adds a row with the simulated garments' own IR."""
     from tqdm import tqdm
 
-    from data.mesh_queries import MeshQuery, interpenetration_ratio
+    from dig_models.geometry.mesh_queries import MeshQuery, interpenetration_ratio
     from dig_models.metrics import euclidean_distance, normal_consistency
 
     rows = {m: [] for m in methods}
@@ -209,7 +209,7 @@ def deform_sdf_table(garment_class: str, data_dir: Path, weights: Path, runs: Pa
     """{'SMPLicit-style w/o proc', ..., 'ours w/ proc'}: SDF-reconstructed meshes draped on TEST EASY."""
     from tqdm import tqdm
 
-    from data.mesh_queries import MeshQuery, interpenetration_ratio
+    from dig_models.geometry.mesh_queries import MeshQuery, interpenetration_ratio
     from dig_models.garment_model import load_sdf
     from dig_models.metrics import chamfer_distance, normal_consistency
     from dig_models.train_sdf import read_sequence_info

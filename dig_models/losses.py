@@ -8,7 +8,7 @@
 
 Sums of the paper are means here (batch sizes then do not change the balance of the terms);
 the weights λ_deform, λ_interp, λ_order (the paper's 1, 0.1, 0.01; ours 1, 10, 0.01) are applied by the trainer.
-Body SDFs are negative inside (:mod:`data.mesh_queries`).
+Body SDFs are negative inside (:mod:`dig_models.geometry.mesh_queries`).
 """
 from __future__ import annotations
 

@@ -18,7 +18,7 @@ import torch
 import trimesh
 from scipy.spatial import cKDTree
 
-from data.mesh_queries import MeshQuery, interpenetration_ratio as _interpenetration_ratio
+from dig_models.geometry.mesh_queries import MeshQuery, interpenetration_ratio as _interpenetration_ratio
 
 DEFAULT_SAMPLES = 30_000
 

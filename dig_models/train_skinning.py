@@ -12,7 +12,7 @@
      |Δx_θ(x) − Δx_θ(x_c)| for off-surface points x (M_clean and near-shell points of
      ``skin_targets.npz``) and their closest template vertex x_c;
    * L_interp: max(0, ε_SDF − SDF_B(x̂)) on the draped template vertices and shell points,
-     SDF_B of the posed body from :class:`data.mesh_queries.MeshQuery` (refit per frame);
+     SDF_B of the posed body from :class:`dig_models.geometry.mesh_queries.MeshQuery` (refit per frame);
    * L_order: pairs of M_clean points that share their closest template vertex ψ, ordered
      by the canonical body SDF; the loss is on the *draped* points' posed body SDF (the
      paper writes SDF_B(x + Δx_θ(x)); with the body posed as well this checks the same
@@ -452,7 +452,7 @@ def train_deform(cfg: DeformTrainConfig, data_dir, run_dir, out, blend_path, bod
     """Train Δx_θ with w(x) from ``blend_path`` frozen; write the full skinning file to ``out``."""
     import torch
 
-    from data.mesh_queries import MeshQuery
+    from dig_models.geometry.mesh_queries import MeshQuery
     from dig_models.garment_model import load_skinning, save_skinning
     from dig_models.skinning import GarmentSkinning
 

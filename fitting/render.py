@@ -53,7 +53,7 @@ from dataclasses import dataclass
 
 import torch
 
-from data.mesh_queries import vertex_normals
+from dig_models.geometry.mesh_queries import vertex_normals
 from fitting.backend import init_mitsuba
 from fitting.camera import Camera
 

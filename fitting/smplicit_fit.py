@@ -19,7 +19,7 @@ What the paper leaves open, decided here:
 * points: uniform in the class's canonical cube (:mod:`dig_models.garment_space`), kept within
   ``SAMPLE_BAND`` of the canonical body (a garment lies within a few cm of the body),
   ``POOL_SIZE`` of them drawn once per fit, posed once (the body is fixed);
-* visibility: a point the body hides from the camera (:meth:`data.mesh_queries.MeshQuery.occluded`)
+* visibility: a point the body hides from the camera (:meth:`dig_models.geometry.mesh_queries.MeshQuery.occluded`)
   says nothing about its pixel and is left out, as are points on another garment's pixels
   (that garment may hide them). Without this the back of a shirt, behind the torso's body
   pixels, would count as "not garment";
@@ -60,7 +60,7 @@ class SmplicitTargets:
 
     def __init__(self, body, betas: torch.Tensor, out, garment_class: str, label: int, target: torch.Tensor, project, to_camera,
                  seed: int = 0):
-        from data.mesh_queries import MeshQuery
+        from dig_models.geometry.mesh_queries import MeshQuery
         from dig_models.skinning import closest_vertex_inputs, drape
 
         self.garment_class = garment_class

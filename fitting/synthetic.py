@@ -115,7 +115,7 @@ def _landmarks_seen(out: BodyOutput, body: BodyModel) -> dict[str, bool]:
     """{landmark: whether a vertex it is regressed from faces the camera (at the origin) unhidden}."""
     if not body.landmark_names:
         return {}
-    from data.mesh_queries import MeshQuery
+    from dig_models.geometry.mesh_queries import MeshQuery
 
     v = out.vertices[0].detach().cpu().double().numpy()
     q = MeshQuery(v, body.faces.cpu().numpy(), winding_number=False)

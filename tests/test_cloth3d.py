@@ -96,7 +96,7 @@ def write_fixture(d, body, template, faces, betas, poses, transl, zrot):
 
 def band(body):
     """An open band around the synthetic torso, 2 cm outside, in the canonical pose."""
-    from data.mesh_queries import vertex_normals
+    from dig_models.geometry.mesh_queries import vertex_normals
 
     with torch.no_grad():
         v = body().canonical_vertices[0].numpy()

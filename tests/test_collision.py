@@ -85,7 +85,7 @@ def test_union_push_gets_points_out_of_overlapping_parts():
     r = _union_radius(col.push_union(x))
     assert r.min() > 0.3 and r.max() < 0.305
     # the metric agrees: no pushed point is inside the body
-    from data.mesh_queries import MeshQuery
+    from dig_models.geometry.mesh_queries import MeshQuery
     assert not MeshQuery(v, f).contains(col.push_union(x).numpy()).any()
 
 

@@ -31,7 +31,7 @@ def test_random_betas_clipped_and_seeded():
 
 
 def test_tiny_drape_keeps_stretch_and_ends_outside(body):
-    from data.mesh_queries import MeshQuery
+    from dig_models.geometry.mesh_queries import MeshQuery
 
     torch.set_num_threads(1)
     params = G.sample_params("tank", 1)
@@ -124,7 +124,7 @@ def test_sleeve_stays_on_the_arm_and_garment_fits_a_shaped_body(body):
     dist = np.linalg.norm(q - (hand + t[:, None] * d), axis=1)
     assert np.median(dist) < 0.08
     # the stored template is the neutral shape: on the mean body with the gap it had on the shaped one
-    from data.mesh_queries import MeshQuery
+    from dig_models.geometry.mesh_queries import MeshQuery
 
     mean = canonical_body()
     vn = neutral_shape(v, f, shaped.vertices, mean.vertices)

@@ -12,7 +12,7 @@ def body():
 
 @pytest.fixture(scope="module")
 def query(body):
-    from data.mesh_queries import MeshQuery
+    from dig_models.geometry.mesh_queries import MeshQuery
 
     return MeshQuery(body.vertices, body.faces)
 

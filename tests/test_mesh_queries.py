@@ -6,7 +6,7 @@ import pytest
 import torch
 import trimesh
 
-from data.mesh_queries import MeshQuery, face_areas, interpenetration_ratio, vertex_normals
+from dig_models.geometry.mesh_queries import MeshQuery, face_areas, interpenetration_ratio, vertex_normals
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ import pytest
 import torch
 import trimesh
 
-from data.mesh_queries import MeshQuery
+from dig_models.geometry.mesh_queries import MeshQuery
 from dig_models.meshing import MeshingConfig, differentiable_surface, extract_mesh
 
 

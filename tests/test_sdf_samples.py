@@ -7,7 +7,7 @@ import pytest
 import torch
 import trimesh
 
-from data.mesh_queries import MeshQuery, interpenetration_ratio, vertex_normals
+from dig_models.geometry.mesh_queries import MeshQuery, interpenetration_ratio, vertex_normals
 from data.sdf_samples import SdfSampleConfig, preprocess_garment, save_samples, shell_distance_grid
 from dig_models.garment_space import GARMENT_SPACES, check_fits, denormalize, normalize
 

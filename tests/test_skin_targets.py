@@ -7,7 +7,7 @@ import pytest
 import torch
 import trimesh
 
-from data.mesh_queries import MeshQuery, vertex_normals
+from dig_models.geometry.mesh_queries import MeshQuery, vertex_normals
 from data.skin_targets import SkinTargetConfig, garment_skin_points, skinning_targets
 
 

@@ -17,7 +17,7 @@ REGIONS = {"upper": (0.05, 0.40), "lower": (-0.45, -0.08)}
 
 def _tube(body, garment_class: str, offset: float):
     """An open band of the canonical body surface (torso or hips/thighs), pushed ``offset`` out."""
-    from data.mesh_queries import vertex_normals
+    from dig_models.geometry.mesh_queries import vertex_normals
 
     with torch.no_grad():
         v = body().canonical_vertices[0].double().numpy()

@@ -37,7 +37,7 @@ def test_order_pairs_share_closest_vertex_and_are_ordered():
 
 def test_interp_loss_on_the_anny_body(anny_body):
     """Points 1 cm inside the body cost ε + 1 cm each; 2 cm outside (beyond ε) cost nothing."""
-    from data.mesh_queries import MeshQuery, vertex_normals
+    from dig_models.geometry.mesh_queries import MeshQuery, vertex_normals
     from dig_models.losses import interp_loss
 
     with torch.no_grad():
@@ -191,7 +191,7 @@ def test_pose_noise_reaches_the_pose_encoder_only(anny_body):
 
     from scipy.spatial import cKDTree
 
-    from data.mesh_queries import MeshQuery
+    from dig_models.geometry.mesh_queries import MeshQuery
     from dig_models.skinning import GarmentSkinning, SkinningConfig
     from dig_models.train_skinning import DeformTrainConfig, _SeqData, deform_step_loss
 

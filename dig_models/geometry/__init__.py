@@ -1,0 +1,1 @@
+"""Geometry on triangle meshes: closest points, signed distances, normals, areas."""
