@@ -1,10 +1,15 @@
 """Write the garment models' MODEL_CARD.md from what the training runs and `dig eval models` recorded.
 
-    python -m dig_models.model_card --data datasets/dig_default --eval runs/eval_s2 \
-        --runs runs/sdf_upper_full runs/blend_upper runs/deform_upper ... [--from-weights] [--out DIR/MODEL_CARD.md]
+    python -m dig_models.model_card --data datasets/dig_default --eval EVAL_DIR \
+        --runs runs/sdf_upper_full runs/blend_upper runs/deform_upper ... [--from-weights] [--notes TEXT] [--out DIR/MODEL_CARD.md]
+
+EVAL_DIR holds the ``eval_models.json`` that ``dig eval models --out EVAL_DIR`` writes; the run
+folders are the ones ``dig train`` creates (``runs/<stage>_<class>...`` by default).
 
 Every figure in the card is read from a file a command wrote (``summary.json`` of each run
-folder, ``eval_models.json``, the dataset's ``meta.json``); nothing is typed in by hand.
+folder, ``eval_models.json``, the dataset's ``meta.json``); nothing is typed in by hand but
+``--notes``: a paragraph on what the shipped models are and why, with the figures behind it
+(what is true of the shipped files, not a history of the runs).
 """
 from __future__ import annotations
 
@@ -63,7 +68,7 @@ def _summary_line(s: dict, out: str) -> str:
 def weight_lines(weights: Path) -> list[str]:
     """Training lines read from the shipped files' own metadata (the ``training`` record each
     training command stores in the file it writes): the card's source when the run folders
-    are gone (a new machine holds only the repository)."""
+    are gone (a clone holds only the repository)."""
     import json as _json
 
     from safetensors import safe_open
@@ -119,7 +124,7 @@ def build(data_dir: Path, eval_dir: Path, runs: list[Path], weights: Path = SHIP
     if notes:
         lines += ["## Notes", "", notes, ""]
     ev = json.loads((eval_dir / "eval_models.json").read_text())
-    mf = ev.get("max_frames", 4)  # reports before session 3 do not record it; they used 4
+    mf = ev.get("max_frames", 4)  # older eval_models.json files do not record it; they used 4
     mg = f" --max-garments {ev['max_garments']}" if ev.get("max_garments") else ""
     lines += ["## Figures reached", "", f"`dig eval models --data {ev['data']} --max-frames {mf}{mg}` (marching cubes at "
               f"{ev['resolution']}³; {ev['seconds'] / 60:.1f} min):", "", markdown(ev)]
@@ -134,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--weights", type=Path, default=SHIPPED)
     p.add_argument("--from-weights", action="store_true",
                    help="also list the training recorded in the weight files' metadata (when run folders are gone)")
-    p.add_argument("--notes", default="", help="a paragraph of notes")
+    p.add_argument("--notes", default="", help="a paragraph on the shipped models: what they are, why, the figures behind it")
     p.add_argument("--out", type=Path, default=SHIPPED / "MODEL_CARD.md")
     a = p.parse_args(argv)
     text = build(a.data, a.eval, a.runs, a.weights, a.notes, a.from_weights)
