@@ -24,8 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 def frames_of(seq: dict, split: str, count: int):
     import torch
 
-    from data.formats import load_sequence
-    from data.make import easy_split_frames
+    from data.formats import easy_split_frames, load_sequence
 
     sd = load_sequence(seq["path"])
     sl = easy_split_frames(sd.num_frames)

@@ -9,7 +9,7 @@ completed sequences in plan order and is rewritten (atomically) after each one.
 Splits: ``train`` sequences use training garments on motions of the training CMU subjects;
 ``test_hard`` sequences use unseen garments on motions of the held-out subjects
 (:func:`data.poses.is_held_out`). TEST EASY is not stored: it is the last 10 % of the frames of
-each train sequence (:func:`easy_split_frames`).
+each train sequence (:func:`data.formats.easy_split_frames`).
 
 Each sequence's body is an adult of random shape (:func:`body_shape`); its garment is made on
 that body, simulated on it, and stored as the neutral-shape template on the mean body (the
@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from data.drape import DrapeConfig, drape_sequence, procedural_motion, random_betas
-from data.formats import SequenceData, save_index, save_sequence
+from data.formats import SequenceData, easy_split_frames, save_index, save_sequence  # noqa: F401 (re-exported)
 from data.cloth3d import neutral_shape
 from data.garments import (LOWER_FAMILIES, UPPER_FAMILIES, belt_vertices, canonical_body, make_garment,
                            params_to_json, sample_params, shaped_canonical_body)
@@ -80,12 +80,6 @@ CONFIGS: dict[str, MakeConfig] = {
     "tiny": MakeConfig(n_upper=1, n_lower=1, n_hard_upper=0, n_hard_lower=0, frames=5, settle_frames=5,
                        motion="procedural"),
 }
-
-
-def easy_split_frames(num_frames: int) -> slice:
-    """TEST EASY frames of a train sequence: its last 10 % (at least one frame)."""
-    k = max(1, int(round(0.1 * num_frames)))
-    return slice(num_frames - k, num_frames)
 
 
 def plan(cfg: MakeConfig) -> list[dict]:

@@ -114,8 +114,7 @@ def recon_table(garment_class: str, data_dir: Path, weights: Path, runs: Path, b
 
 
 def _frames(seq: dict, split: str, max_frames: int):
-    from data.formats import load_sequence
-    from data.make import easy_split_frames
+    from data.formats import easy_split_frames, load_sequence
 
     sd = load_sequence(seq["path"])
     sl = easy_split_frames(sd.num_frames) if split == "easy" else slice(0, sd.num_frames)

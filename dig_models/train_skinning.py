@@ -4,7 +4,7 @@
    KL(w̄ ‖ w) (:func:`dig_models.losses.skinning_kl`) to the sparse targets of every train
    sequence's ``skin_targets.npz`` (template vertices, points on M_clean and near it).
 2. **deform** — the pose displacement Δx_θ, w(x) frozen, on the TRAIN frames of the train
-   sequences (TEST EASY, the last 10 %, is held out: :func:`data.make.easy_split_frames`):
+   sequences (TEST EASY, the last 10 %, is held out: :func:`data.formats.easy_split_frames`):
 
        λ_deform L_deform + λ_interp L_interp + λ_order L_order,   λ = 1, 10, 0.01   (Eq. 11; the paper's λ_interp is 0.1)
 
@@ -319,8 +319,7 @@ def prepare_sequence(seq: dict, model, body, canonical_query, cfg: DeformTrainCo
     import torch
     from scipy.spatial import cKDTree
 
-    from data.formats import load_sequence
-    from data.make import easy_split_frames
+    from data.formats import easy_split_frames, load_sequence
     from dig_models.losses import order_pairs
 
     sd = load_sequence(seq["path"])

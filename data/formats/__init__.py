@@ -5,7 +5,7 @@ by name; every ``save_*`` writes atomically (temp name, then ``os.replace``).
 """
 from __future__ import annotations
 
-from data.formats.index import load_index, save_index
+from data.formats.index import easy_split_frames, load_index, save_index
 from data.formats.mesh import load_obj, save_obj
 from data.formats.sequence import SequenceData, load_sequence, save_sequence
 
@@ -15,5 +15,5 @@ FORMATS = {
     "index": (load_index, save_index),
 }
 
-__all__ = ["FORMATS", "SequenceData", "load_index", "load_obj", "load_sequence", "save_index", "save_obj",
-           "save_sequence"]
+__all__ = ["FORMATS", "SequenceData", "easy_split_frames", "load_index", "load_obj", "load_sequence", "save_index",
+           "save_obj", "save_sequence"]

@@ -2,6 +2,8 @@
 
 Layout: ``{"format": "dig-drape-v1", "sequences": [{"id", "class", "family", "split", "num_frames"}, ...],
 "config": {...}}`` with ``class`` in {upper, lower} and ``split`` in {train, test_hard}.
+TEST EASY is not stored: it is the last 10 % of the frames of each train sequence
+(:func:`easy_split_frames`).
 """
 from __future__ import annotations
 
@@ -11,6 +13,12 @@ from pathlib import Path
 
 FORMAT = "dig-drape-v1"
 SPLITS = ("train", "test_hard")
+
+
+def easy_split_frames(num_frames: int) -> slice:
+    """TEST EASY frames of a train sequence: its last 10 % (at least one frame)."""
+    k = max(1, int(round(0.1 * num_frames)))
+    return slice(num_frames - k, num_frames)
 
 
 def save_index(path: str | Path, sequences: list[dict], config: dict | None = None) -> None:
