@@ -1,10 +1,10 @@
 """Collision post-processing of draped garments: push points inside the body out of it.
 
 The learned pose displacement Δx_θ is one field per garment class, so on a garment or a
-pose it has not seen it can move cloth into the body (TEST HARD, 8 garments per class, session-8
-models: upper IR 8.3 % with the learned draping alone, 0.95 % after this step; lower 5.3 →
-0.7 %; see MODEL_CARD.md). Draping methods commonly finish with a collision step; this is ours, applied
-after M_G (it is not part of the paper's Eq. 6):
+pose it has not seen it can move cloth into the body (TEST HARD, 8 garments per class, shipped
+models: upper IR 8.3 % with the learned draping alone, 0.94 % after this step; lower 5.2 →
+0.65 %; dig_models/weights/garments/MODEL_CARD.md). Draping methods commonly finish with a
+collision step; this is ours, applied after M_G (it is not part of the paper's Eq. 6):
 
     x' = x + max(0, m − d(x)) n(x)
 
@@ -24,14 +24,11 @@ that are not buried in another body part, so a point pressed between arm and tor
 outside both. Where parts overlap, a garment tube around one part must cross the other (a
 trouser leg around a thigh pressed into the other thigh), so faces bridging the overlap stay
 inside whatever the push does: that is the floor the simulated garments show too (IR of the
-simulation on its own body: TEST EASY 2.29 / 0.91 %, eval-synthetic 2.52 / 1.66 %, session 11).
-Measured with the shipped weights (session 11, ``dig eval models --tables deform_easy,deform_hard
---max-frames 4 --max-garments 12``; upper / lower IR %, one push → union push): TEST EASY (12
-train garments × 4 frames) 1.43 → 1.05 / 0.51 → 0.38, TEST HARD (8 × 4) 0.94 → 0.67 / 0.65 →
-0.39, ED within 0.1 mm. On ``dig eval-synthetic --n 20`` the GT-body fits' IR went 1.26 / 1.26 →
-0.65 / 0.70 %. With 24 train garments per class (session 13, ``--max-garments 24``, the model
-card's tables): TEST EASY 1.28 → 0.85 / 0.84 → 0.60, TEST HARD 0.94 → 0.67 / 0.65 → 0.39. The face pass is worth ~0.1 % (TEST EASY upper 1.16 without it); lifting deeper
-centroids too (3 cm instead of 1 cm) gave 1.21 %: those are faces bridging an overlap.
+simulation on its own body, upper / lower: TEST EASY 2.34 / 1.41 %, TEST HARD 2.18 / 1.07 %).
+With the shipped weights (the model card's tables, ``--max-frames 4 --max-garments 24``; upper /
+lower IR %, one push → union push): TEST EASY 1.28 → 0.85 / 0.84 → 0.60, TEST HARD 0.94 → 0.67 /
+0.65 → 0.39, ED within 0.1 mm. The face pass (``FACE_PUSH_DEPTH``) is worth ~0.1 % of IR;
+deeper centroids are faces bridging an overlap, which lifting does not get out (docs/results.md).
 """
 from __future__ import annotations
 
@@ -128,13 +125,13 @@ class BodyCollider:
 
         ``faces``: the points' (F, 3) triangles. IR counts a face by its centroid, and a long
         edge over curved skin can have both ends outside and its middle inside (0.16 % of a
-        t-shirt's area on one eval-synthetic item, centroids ≤ 5 mm deep, edges ~28 mm); then
+        t-shirt's area on one eval synthetic item, centroids ≤ 5 mm deep, edges ~28 mm); then
         ``passes`` more rounds move the vertices of faces whose centroid is inside by the mean of
         their faces' centroid pushes.
 
         Costs winding-number queries of every body vertex per :meth:`update` and of the points
         (and the centroids of faces near the body) per pass: 0.17 s + 0.3–0.45 s per garment of
-        ~25k vertices on the 2-core machine, so the fit applies it once, to the meshes it writes. Differentiable
+        ~25k vertices on a 2-core CPU, so the fit applies it once, to the meshes it writes. Differentiable
         w.r.t. the body vertices (an inside point follows its exposed face) and, for outside
         points, w.r.t. ``points``."""
         if self.vertices is None:

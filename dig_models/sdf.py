@@ -115,9 +115,9 @@ def sdf_loss(model: GarmentSDF, z: torch.Tensor, x_vol: torch.Tensor, s_vol: tor
             (the paper's). Do not combine a clamp with the eikonal term: the clamped target
             asks only "≥ clamp" far from the garment while the eikonal term asks for unit
             slope, and the network meets both with thin ghost shells of other garments
-            (measured: shorts decoded with trouser legs; the shipped session-3 SDFs had recon
-            CD up to 503 ×10⁻⁴ on shorts and 95 on tanks, now ≤ 1.41 unclamped; per garment in
-            ``dig eval models --tables recon``'s JSON). (Default: None)
+            (measured: shorts decoded with trouser legs, recon CD up to 503 ×10⁻⁴ on shorts and 95
+            on tanks with the clamp, ≤ 1.41 unclamped; per garment in ``dig eval models --tables
+            recon``'s JSON; docs/results.md). (Default: None)
 
     Returns:
         dict with 'loss' and its terms 'sdf', 'normal', 'eikonal', 'reg'.

@@ -143,10 +143,10 @@ class PoseDisplacementEnsemble(nn.Module):
     It exposes the single network's interface: ``blend_matrices`` concatenates the members'
     M_k(x) along the embedding axis and ``embed`` their e_k(θ)/K, so M(x) e(θ) is the mean,
     and draping, caching and fitting use it unchanged. Why: on unseen garments and motions (TEST
-    HARD, session 8) the mean of two networks draped with ED 38.8 / 26.3 mm (upper / lower)
-    where each alone gave 40.0 and 40.2 / 27.0 and 27.9 mm: their errors are partly
-    independent (``dig eval models --weights DIR --tables deform_hard --max-frames 4``, DIR holding
-    the ensemble or one member; MODEL_CARD.md). It costs K times the Δx_θ MLP passes.
+    HARD) the shipped pair's mean draped with ED 38.8 / 26.3 mm (upper / lower) where each alone
+    gave 40.0 and 40.2 / 27.0 and 27.9 mm: their errors are partly independent (``dig eval models
+    --weights DIR --tables deform_hard --max-frames 4``, DIR holding the ensemble or one member;
+    the garment model card, docs/results.md). It costs K times the Δx_θ MLP passes.
     """
 
     def __init__(self, config: SkinningConfig):

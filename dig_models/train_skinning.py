@@ -73,12 +73,10 @@ class DeformTrainConfig:
             sequences, and so their garments' dynamics, apart by the exact pose. (Default: 0)
         encoder_joints: ``all`` (every joint but the root) or ``garment``: only the joints that
             move the class's garment (:data:`GARMENT_JOINTS`), so the encoder cannot key a
-            sequence's cloth dynamics on, say, the legs of a t-shirt's wearer. Measured (session 7,
-            upper, 4000 steps, session-4 w(x), 8 garments × 4 frames per split): TEST HARD ED 45.3 →
-            39.7 mm, TEST EASY 31.7 → 31.3 mm. Tried beside it, one change each: a linear encoder
-            (``encoder_depth`` 0) 43.7 / 35.6, ``pose_noise`` 0.15 rad 44.7 / 33.3, ``pose_freqs`` 2
-            45.8 / 32.8; with the garment joints, a linear encoder 41.2 and pose noise 0.15 / 0.3 rad
-            42.7 / 43.1 on TEST HARD (worse than the garment joints alone). (Default: garment)
+            sequence's cloth dynamics on, say, the legs of a t-shirt's wearer: on upper (4000 steps,
+            8 garments × 4 frames per split) TEST HARD ED 45.3 → 39.7 mm, better than a linear
+            encoder, pose noise or fewer frequencies (docs/results.md, "Garment models").
+            (Default: garment)
         steps: (Default: 2000)
         frames_per_step: frames of one sequence per step. (Default: 4)
         surface_points: template vertices per step. (Default: 1024)
@@ -357,12 +355,11 @@ def _prepared_sequences(run_dir: Path, seqs: list[dict], model, body, canonical_
     """:func:`prepare_sequence` of every sequence, cached per sequence in ``run_dir/prepared.pt``.
 
     The w(x) pass over each sequence's template and shell points is the slow part of a deform
-    run's start (7–12 min for 48 garments on this machine's CPU; 4.3 min for 72 since
-    :meth:`GarmentSkinning.prepare` flushes denormals, with four jobs on the 2 cores); a resumed
-    run loads it instead.
+    run's start (4.3 min for 72 garments on a 2-core CPU shared by four jobs, with
+    :meth:`GarmentSkinning.prepare` flushing denormals); a resumed run loads it instead.
     A sequence's entry is reused when the blend file, the settings that shape it and the
     sequence's files are unchanged, so a run on a grown dataset prepares only the new sequences
-    (copy an earlier run's ``prepared.pt`` into the new run folder). The cache is rewritten
+    (copy another run's ``prepared.pt`` into the new run folder). The cache is rewritten
     atomically whenever something was recomputed."""
     import hashlib
 
@@ -386,7 +383,7 @@ def _prepared_sequences(run_dir: Path, seqs: list[dict], model, body, canonical_
             cached = None
         if isinstance(cached, dict) and isinstance(cached.get("key"), dict):
             ck = dict(cached["key"])
-            if ck.get("format") == 1:  # one list for all sequences (sessions ≤ 7)
+            if ck.get("format") == 1:  # the older cache: one list for all sequences
                 known = {st[0]: (st, d) for st, d in zip(ck.pop("sequences", []), cached["data"])}
                 ck["format"] = 2
             elif ck.get("format") == 2:
