@@ -209,7 +209,7 @@ def keypoint_error(fitter, result, keypoints) -> float | None:
 
 def fit_config(iters: int | None = None, resolution: int = 256, seed: int = 0,
                collision_margin: float | None = None, latent_search: bool = True, pose_space: str | None = None,
-               deterministic: bool = False, choose_after: str = "body", overrides: list[str] | tuple = ()):
+               deterministic: bool = False, pose_choice: str | None = None, overrides: list[str] | tuple = ()):
     """The FitConfig of the `dig fit` / `dig batch` / `dig eval real` flags (None: FitConfig's
     default), ``overrides`` the ``--set FIELD=VALUE`` strings last; validated."""
     from fitting.fit import FitConfig, config_overrides
@@ -229,14 +229,24 @@ def fit_config(iters: int | None = None, resolution: int = 256, seed: int = 0,
         cfg = replace(cfg, collision_margin=collision_margin)
     if pose_space is not None:
         cfg = replace(cfg, pose_space=pose_space)  # FitConfig refuses an unknown one
-    if choose_after not in ("body", "end"):
-        raise ValueError(f"--choose-after must be body or end, got {choose_after!r}")
-    if choose_after == "end":  # each branch runs the whole garment stage (FitConfig.best_probe_iters)
-        cfg = replace(cfg, best_probe_iters=cfg.stage_iters()[2])
-    cfg = replace(cfg, **config_overrides(list(overrides)))
-    if cfg.iters < 1:
-        raise ValueError(f"--set iters must be >= 1, got {cfg.iters}")
-    return cfg
+    if pose_choice is not None:
+        if pose_choice not in ("body", "end"):
+            raise ValueError(f"--pose-choice must be body or end, got {pose_choice!r}")
+        cfg = replace(cfg, pose_choice=pose_choice)
+    over = config_overrides(list(overrides))
+    if over.get("iters", 1) < 1:
+        raise ValueError(f"--set iters must be >= 1, got {over['iters']}")
+    return replace(cfg, **over)
+
+
+class _Renamed(argparse.Action):
+    """A flag's old spelling: stores its value under the new name and names the new spelling on stderr."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        import sys
+
+        print(f"dig: {option_string} is now --{self.dest.replace('_', '-')}", file=sys.stderr)
+        setattr(namespace, self.dest, values)
 
 
 def add_fit_config_flags(p) -> None:
@@ -250,12 +260,14 @@ def add_fit_config_flags(p) -> None:
     p.add_argument("--pose-space", choices=("best", "angles", "latent"), default=None,
                    help="body joints fitted as angles, in the pose prior's latent space (plus a residual), or "
                         "the body stage both ways keeping the better fit (default: FitConfig.pose_space, best)")
-    p.add_argument("--choose-after", choices=("body", "end"), default="body",
+    p.add_argument("--pose-choice", choices=("body", "end"), default=None,
                    help="with --pose-space best: keep the better branch after the body stage, or run both "
-                        "branches to the end of the fit (garments included) and keep the better one: ~1.7x "
-                        "the time (mean body error 79 -> 71 mm on dig eval-synthetic --variants ours_no_init)")
+                        "branches to the end of the fit (garments included) and keep the better one, ~1.7x the "
+                        "time (FitConfig.pose_choice; default: body)")
+    p.add_argument("--choose-after", dest="pose_choice", choices=("body", "end"), action=_Renamed,
+                   help=argparse.SUPPRESS)  # the old spelling of --pose-choice
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="any FitConfig field (fitting/fit.py), e.g. --set part_keypoints=False; applied last")
+                   help="any FitConfig field (fitting/fit/config.py), e.g. --set part_keypoints=False; applied last")
     p.add_argument("--deterministic", action="store_true",
                    help="the same inputs and seed give the same fit, bit for bit (CPU: Dr.Jit on one thread, "
                         "~15%% slower); without it two runs differ by drjit's summation order")
@@ -268,7 +280,7 @@ def _cmd_fit(args) -> int:
     inputs = read_inputs(args.seg, args.labels, args.image, args.instances, args.person, args.keypoints, args.camera,
                          args.body_init, args.garments)
     cfg = fit_config(args.iters, args.resolution, args.seed, args.collision_margin, not args.no_latent_search,
-                     args.pose_space, args.deterministic, args.choose_after, args.set)
+                     args.pose_space, args.deterministic, args.pose_choice, args.set)
     result = run_fit(inputs, args.out, cfg, args.body, args.device, args.weights, args.skinning)
     ious = ", ".join(f"{k} {v:.3f}" for k, v in result.iou.items())
     print(f"dig fit: {args.out}: IoU {ious}; {result.seconds['total_s']:.1f} s "

@@ -323,28 +323,33 @@ def test_fit_config_pose_space_flag():
     assert fit_config(pose_space="angles").pose_space == "angles"
     with pytest.raises(ValueError, match="pose_space"):
         fit_config(pose_space="euler")
-    with pytest.raises(ValueError, match="best_probe_iters"):
-        FitConfig(best_probe_iters=-1)
-    # --choose-after end: each branch of 'best' runs the whole garment stage before the choice
-    assert fit_config().best_probe_iters == 0
-    assert fit_config(choose_after="end").best_probe_iters == FitConfig().stage_iters()[2] == 68
-    assert fit_config(iters=20, choose_after="end").best_probe_iters == FitConfig(iters=20).stage_iters()[2] == 9
-    with pytest.raises(ValueError, match="--choose-after must be body or end"):
-        fit_config(choose_after="garments")
+    for bad in ("garments:-1", "garments", "middle"):
+        with pytest.raises(ValueError, match="pose_choice must be 'body', 'end' or 'garments:N'"):
+            FitConfig(pose_choice=bad)
+    # pose_choice: how many garment iterations each branch of 'best' runs before the choice
+    from fitting.fit.config import choice_iterations
+
+    assert fit_config().pose_choice == "body" and choice_iterations("body", 68) == 0
+    assert fit_config(pose_choice="end").pose_choice == "end" and choice_iterations("end", 68) == 68
+    assert choice_iterations("garments:20", 68) == 20 and choice_iterations("garments:90", 68) == 68
+    with pytest.raises(ValueError, match="--pose-choice must be body or end"):
+        fit_config(pose_choice="garments")
+    with pytest.raises(ValueError, match="iters must be >= 1"):
+        FitConfig(iters=0)
 
 
-def test_keypoint_sigma_schedule():
-    from fitting.fit import FitConfig, _keypoint_sigma_schedule
+def testkeypoint_sigma_schedule():
+    from fitting.fit import FitConfig, keypoint_sigma_schedule
 
     off = FitConfig(keypoint_sigma=0.03, keypoint_sigma_start=0.0)
-    assert _keypoint_sigma_schedule(off, "global", 0, 30, 52) == 0.03
+    assert keypoint_sigma_schedule(off, "global", 0, 30, 52) == 0.03
     c = FitConfig(keypoint_sigma=0.02, keypoint_sigma_start=0.2)
-    s = [_keypoint_sigma_schedule(c, "global", i, 30, 52) for i in range(30)]
-    s += [_keypoint_sigma_schedule(c, "body", i, 30, 52) for i in range(52)]
+    s = [keypoint_sigma_schedule(c, "global", i, 30, 52) for i in range(30)]
+    s += [keypoint_sigma_schedule(c, "body", i, 30, 52) for i in range(52)]
     assert s[0] == pytest.approx(0.2) and s[-1] == pytest.approx(0.02)
     assert all(a > b for a, b in zip(s, s[1:]))
     assert s[40] == pytest.approx(0.2 * 0.1 ** (40 / 81))      # geometric over both stages
-    assert _keypoint_sigma_schedule(c, "garments", 0, 30, 52) == 0.02
+    assert keypoint_sigma_schedule(c, "garments", 0, 30, 52) == 0.02
 
 
 def test_smplicit_procedure_recovers_a_sphere_garment(anny_body, monkeypatch):
@@ -621,10 +626,10 @@ def test_best_pose_space_keeps_the_better_branch(anny_body, one_drjit_thread):
 def test_best_probe_resumes_the_chosen_branch(tmp_path, anny_body, tiny_weights, one_drjit_thread, monkeypatch,
                                               winner, probe):
     """pose_space='best' with a garment: each branch runs its latent search and
-    ``best_probe_iters`` garment iterations before the choice, and the chosen one resumes
+    the garment iterations ``pose_choice`` names before the choice, and the chosen one resumes
     with its own Adam moments, step-size schedule, skinning cache and collider: the fit
     equals that space run alone, whichever branch wins; with the whole garment stage as the
-    probe (``--choose-after end``) the winner has nothing left to run."""
+    probe (``pose_choice='end'``) the winner has nothing left to run."""
     from fitting.fit_command import run_fit
 
     score = Fitter.data_score
@@ -632,10 +637,11 @@ def test_best_probe_resumes_the_chosen_branch(tmp_path, anny_body, tiny_weights,
     monkeypatch.setattr(Fitter, "data_score", lambda self, stage, it: score(self, stage, it) + (
         10.0 if (self._latent is not None) == (loser == "latent") else 0.0))
     inputs = tiny_upper_inputs(tmp_path, anny_body)
-    cfg = FitConfig(iters=14, resolution=64, mc_resolution=33, reextract_every=3, best_probe_iters=probe)
+    cfg = FitConfig(iters=14, resolution=64, mc_resolution=33, reextract_every=3,
+                    pose_choice=f"garments:{probe}")
     res = run_fit(inputs, str(tmp_path / "best"), cfg, weights=str(tiny_weights), show_progress=False)
     ps = res.pose_space
-    assert ps["chosen"] == winner and ps["probe_garment_iterations"] == probe and ps["data_terms"][loser] > 10.0
+    assert ps["chosen"] == winner and ps["choice_garment_iterations"] == probe and ps["data_terms"][loser] > 10.0
     assert [h["iteration"] for h in res.history] == list(range(14))  # the chosen branch's iterations only
     assert len([h for h in res.history if h["stage"] == 2]) == 6
     alone = run_fit(inputs, str(tmp_path / "alone"), replace(cfg, pose_space=winner),
