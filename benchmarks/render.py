@@ -3,7 +3,8 @@
 Prints a table: resolution × triangle count → median milliseconds of ``render`` plus
 ``backward`` of a soft-IoU loss (median of ``--repeats`` runs after one warm-up), and the
 ratio to the 128² / ~10k-triangle case measured in the same run. ``--compare`` also times
-``direct_projective`` (the set-up DESIGN.md recorded) on the same meshes and prints the ratio.
+``direct_projective`` (Mitsuba's other visibility-differentiating integrator, without indirect
+silhouettes) on the same meshes and prints the ratio.
 
     .venv/bin/python benchmarks/render.py [--repeats 5] [--spp 4] [--compare]
 """

@@ -1,7 +1,7 @@
 """Physics draping of a canonical garment on a moving body with Newton (VBD cloth, CPU).
 
-Set-up (the one measured to work on these machines, see DESIGN.md): the body is a *mesh shape*
-collider whose warp mesh points are replaced and refit every frame; the garment is a cloth mesh
+Set-up: the body is a *mesh shape* collider whose warp mesh points are replaced and refit every
+frame; the garment is a cloth mesh
 (triangle FEM stretch + dihedral bending) solved with ``SolverVBD``; 8 substeps at 30 fps; soft
 contact ke = 1e4, μ = 0.3. The body-as-particles set-up (VBD self contact) is 100× slower: avoid it.
 

@@ -34,7 +34,7 @@ reversed copy of the mesh ``BACK_OFFSET`` behind it (along the vertex normals), 
 black, takes none of the silhouette samples, and carries no gradient (so it costs a scene update
 of its triangles, ~75 ms per render and backward for two 6k-face garments at 192²; the fit uses it
 for its final masks, not while optimising: ``FitConfig.two_sided_garments``). Measured on
-the 20 items of ``dig eval-synthetic --n 20`` (session 12): one-sided, 2.2 % of the simulated
+the 20 items of ``dig eval-synthetic --n 20`` (at b15ed6a): one-sided, 2.2 % of the simulated
 garments' visible pixels (up to 13.7 % on a pair of shorts seen from below) were back faces
 rendered as background, and 0.5–5.4 % of the fitted garments'.
 
@@ -111,7 +111,8 @@ class MaskRenderer:
     # max_depth 1: emission seen directly, no emitter sampling (the BSDF is black);
     # sppc 0: constant emission has no interior derivative; sppi 0: no indirect silhouettes.
     # Only the primary-visibility (silhouette) term remains. benchmarks/render.py --compare
-    # times it against DIRECT_PROJECTIVE, the set-up DESIGN.md recorded.
+    # times it against DIRECT_PROJECTIVE: Mitsuba's direct_projective integrator, without
+    # indirect silhouettes (sppi 0), the other integrator that differentiates visibility.
     INTEGRATOR = {"type": "prb_projective", "max_depth": 1, "sppc": 0, "sppi": 0}
     DIRECT_PROJECTIVE = {"type": "direct_projective", "sppi": 0}
 

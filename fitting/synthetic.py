@@ -87,7 +87,7 @@ def render_label_map(renderer: MaskRenderer, body: BodyModel, body_vertices: tor
     meshes = [MeshInput(body_vertices, body.faces[parts == p], int(p)) for p in torch.unique(parts)]
     for name, (v, f) in garments.items():
         # two-sided: the inside of single-sheet cloth, seen through a collar or a trouser leg,
-        # is garment in a segmentation, not a hole (2.2 % of its pixels on average, session 12)
+        # is garment in a segmentation, not a hole (2.2 % of its pixels on average: fitting/render.py)
         meshes.append(MeshInput(v, f, CIHP_UPPER if name == "upper" else CIHP_PANTS, two_sided=True))
     img = renderer.render_target(meshes, spp=spp)      # (H, W, 20)
     cover = img.sum(-1)

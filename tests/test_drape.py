@@ -49,8 +49,8 @@ def test_tiny_drape_keeps_stretch_and_ends_outside(body):
     e, rest = G.edge_lengths(v, f)
     q = res.garment_vertices[-1]
     ratio = np.linalg.norm(q[e[:, 0]] - q[e[:, 1]], axis=1) / rest
-    # 99th percentile: below 1.35 on earlier machines, 1.3507 on session 11's (same package
-    # versions, warp 1.19 and 1.20 alike): the solver's float results differ by CPU
+    # 99th percentile: ~1.35, in the last digits CPU-dependent with the same package versions
+    # (1.3507 on one CPU, below 1.35 on others; warp 1.19 and 1.20 alike), hence the bar 1.37
     assert np.percentile(ratio, 99) < 1.37 and ratio.max() < cfg.max_stretch
     assert np.percentile(ratio, 1) > 0.7
     # the garment moved (gravity, body) but stayed on the body, outside it
