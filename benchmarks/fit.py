@@ -23,8 +23,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from fitting.fit import FitConfig, config_overrides  # noqa: E402
-from fitting.fit_command import read_inputs, run_fit  # noqa: E402
+from fitting.fit_command import fit_config, read_inputs, run_fit  # noqa: E402
 
 COMPONENTS = ("marching_cubes_s", "skinning_mlps_s", "sdf_s", "body_s", "render_s", "backward_s", "interp_s",
               "collision_s", "latent_search_s", "limb_flips_s")
@@ -39,13 +38,13 @@ def main() -> None:
     ap.add_argument("--skinning", default="both", choices=("both", "learned", "closest"))
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="FitConfig override")
     args = ap.parse_args()
+    try:  # as `dig fit` refuses them: --iters and --set iters >= 1, known --set fields
+        cfg = fit_config(args.iters, args.resolution, overrides=args.set)
+    except ValueError as e:
+        print(f"benchmarks/fit.py: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
     ex = Path(args.example)
     inputs = read_inputs(str(ex / "seg.png"), "cihp", camera=str(ex / "camera.json"), keypoints=str(ex / "keypoints.json"))
-    try:
-        overrides = config_overrides(args.set)
-    except ValueError as e:
-        raise SystemExit(str(e)) from None
-    cfg = replace(FitConfig(resolution=args.resolution), **({"iters": args.iters} if args.iters else {}), **overrides)
     rows = {}
     kinds = ("learned", "closest") if args.skinning == "both" else (args.skinning,)
     for skinning in kinds:

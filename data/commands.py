@@ -1,16 +1,24 @@
-"""`dig data ...`: garments, make (the draped dataset), show (a picture of a sequence).
+"""`dig data ...`: garments, make (the draped dataset), preprocess (SDF samples and skinning
+targets), import-cloth3d, show (a picture of a sequence).
 
-Heavy imports (torch, warp, Newton) happen inside the command functions so `dig --help` stays fast.
+This module owns the ``data`` group; ``preprocess`` and ``import-cloth3d`` are defined with their
+implementation in :mod:`data.preprocess_commands`. Heavy imports (torch, warp, Newton) happen
+inside the command functions so `dig --help` stays fast.
 """
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
+# old spellings (argv words) → new, kept for one release (:func:`fitting.cli.resolve_alias`)
+ALIASES = {("preprocess",): ("data", "preprocess"), ("cloth3d-import",): ("data", "import-cloth3d")}
+
 
 def register(sub) -> None:
     """Add ``dig data`` and its sub-commands to the CLI."""
-    p = sub.add_parser("data", help="procedural garments, physics-draped training data, pictures of it")
+    from data import preprocess_commands
+
+    p = sub.add_parser("data", help="procedural garments, physics-draped training data and its preprocessing")
     dsub = p.add_subparsers(dest="data_command", metavar="ACTION")
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
@@ -32,6 +40,8 @@ def register(sub) -> None:
     m.add_argument("--motion", choices=["cmu", "procedural"], default=None, help="motion source")
     m.add_argument("--workers", type=int, default=1, help="sequences simulated in parallel processes (default 1)")
     m.set_defaults(func=_cmd_make)
+
+    preprocess_commands.register_data(dsub)  # preprocess, import-cloth3d
 
     s = dsub.add_parser("show", help="render a few draped frames of a sequence (body + garment) to a PNG")
     s.add_argument("seq", help="sequence folder DIR/<seq_id>")

@@ -1,4 +1,4 @@
-"""`dig preprocess DATA_DIR`: SDF samples and skinning targets for every finished sequence.
+"""`dig data preprocess DATA_DIR`: SDF samples and skinning targets for every finished sequence.
 
 For each ``DATA_DIR/<seq>/`` holding ``DONE``, ``template.obj`` and ``garment.json`` (with
 ``class``: ``upper`` | ``lower``), it writes, each file atomically (temp name, then rename):
@@ -13,8 +13,8 @@ For each ``DATA_DIR/<seq>/`` holding ``DONE``, ``template.obj`` and ``garment.js
 Folders already done are skipped, so an interrupted run resumes where it stopped. Sequences that
 share a template (same file content) are computed once and copied.
 
-`dig cloth3d-import SAMPLE... --smpl PATH --out DIR` converts CLOTH3D samples (:mod:`data.cloth3d`)
-into the same dataset layout, ready for ``dig preprocess DIR --body smpl:PATH``.
+`dig data import-cloth3d SAMPLE... --smpl PATH --out DIR` converts CLOTH3D samples (:mod:`data.cloth3d`)
+into the same dataset layout, ready for ``dig data preprocess DIR --body smpl:PATH``.
 """
 from __future__ import annotations
 
@@ -30,9 +30,9 @@ OUTPUTS = ("sdf_samples.npz", "sdf_samples_noproc.npz", "skin_targets.npz", "mes
 MARKER = "preprocess.json"
 
 
-def register(sub) -> None:
-    """Add ``dig preprocess`` to the CLI."""
-    p = sub.add_parser("preprocess", help="SDF samples (interpenetration-aware) and skinning targets of a dataset")
+def register_data(dsub) -> None:
+    """Add ``dig data preprocess`` and ``dig data import-cloth3d`` to the ``dig data`` group."""
+    p = dsub.add_parser("preprocess", help="SDF samples (interpenetration-aware) and skinning targets of a dataset")
     p.add_argument("data_dir", help="dataset folder (one sub-folder per sequence, made by `dig data make`)")
     p.add_argument("--resolution", type=int, default=256, help="SDF grid nodes per axis (default 256)")
     p.add_argument("--epsilon", type=float, default=0.010, help="shell half-thickness ε in metres (default 0.010)")
@@ -43,7 +43,7 @@ def register(sub) -> None:
     p.add_argument("--limit", type=int, default=0, help="process at most this many sequences (0 = all)")
     p.add_argument("--force", action="store_true", help="redo sequences already preprocessed")
     p.set_defaults(func=run_preprocess)
-    c = sub.add_parser("cloth3d-import", help="convert CLOTH3D samples (needs SMPL files) into a DIG dataset folder")
+    c = dsub.add_parser("import-cloth3d", help="convert CLOTH3D samples (needs SMPL files) into a DIG dataset folder")
     c.add_argument("samples", nargs="+", help="CLOTH3D sample folders (each holds info.mat, <Garment>.obj/.pc16)")
     c.add_argument("--out", required=True, help="dataset folder to write (one sub-folder per sample and garment)")
     c.add_argument("--smpl", default=None, help="SMPL model file used for both genders")
@@ -238,7 +238,7 @@ def run_cloth3d_import(args) -> int:
 
     files = {0: args.smpl_female or args.smpl, 1: args.smpl_male or args.smpl}
     if not any(files.values()):
-        raise ValueError("cloth3d-import needs --smpl, or --smpl-female and --smpl-male")
+        raise ValueError("import-cloth3d needs --smpl, or --smpl-female and --smpl-male")
     wanted = [g for g in args.garments.split(",") if g]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -264,5 +264,5 @@ def run_cloth3d_import(args) -> int:
                             "split": "train", "num_frames": int(info["poses"].shape[1])})
     save_index(out / "index.json", entries, {"source": "cloth3d"})
     print(f"{out}: {len(entries)} CLOTH3D sequences ({skipped} garments of other classes skipped); "
-          f"next: dig preprocess {out} --body smpl:PATH")
+          f"next: dig data preprocess {out} --body smpl:PATH")
     return 0

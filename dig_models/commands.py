@@ -1,5 +1,7 @@
 """`dig train ...`: one sub-subcommand per trainer.
 
+    dig train sdf | weights | displacement | ensemble | pose-prior
+
 Each module in ``TRAIN_MODULES`` defines ``register_train(train_subparsers)``; heavy
 imports happen inside the command functions so ``dig --help`` stays fast.
 """
@@ -8,15 +10,28 @@ from __future__ import annotations
 import importlib
 
 TRAIN_MODULES: tuple[str, ...] = (
-    "dig_models.pose_prior_train",
-    "dig_models.train_sdf",
-    "dig_models.train_skinning",
+    "dig_models.train_sdf",        # sdf
+    "dig_models.train_skinning",   # weights, displacement, ensemble
+    "dig_models.pose_prior_train",  # pose-prior
 )
+
+# old spellings (argv words) → new, kept for one release (:func:`fitting.cli.resolve_alias`)
+ALIASES = {("train", "blend"): ("train", "weights"), ("train", "deform"): ("train", "displacement")}
+
+
+def current_spelling(command: str) -> str:
+    """A recorded ``dig train ...`` command line in today's spelling (``dig train blend`` →
+    ``dig train weights``); the two spellings run the same trainer."""
+    for old, new in ALIASES.items():
+        prefix = " ".join(("dig", *old))
+        if command == prefix or command.startswith(prefix + " "):
+            return " ".join(("dig", *new)) + command[len(prefix):]
+    return command
 
 
 def register(sub) -> None:
     """Add ``dig train`` and its trainers to the CLI."""
-    p = sub.add_parser("train", help="train a model (pose prior, garment SDF, skinning field, pose displacement)")
+    p = sub.add_parser("train", help="train a model (garment SDF, skinning weights, pose displacement, pose prior)")
     tsub = p.add_subparsers(dest="trainer", metavar="MODEL")
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
     for name in TRAIN_MODULES:

@@ -9,11 +9,8 @@ def _run(args) -> int:
     return run_eval_models(args)
 
 
-def register(sub) -> None:
-    """Add ``dig eval models`` to the CLI."""
-    p = sub.add_parser("eval", help="evaluate trained models (the paper's tables)")
-    esub = p.add_subparsers(dest="evaluation", metavar="WHAT")
-    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+def register_eval(esub) -> None:
+    """Add ``dig eval models`` to the ``dig eval`` group (:mod:`fitting.eval_commands`)."""
     m = esub.add_parser("models", help="garment reconstruction / deformation tables (markdown + JSON)")
     m.add_argument("--data", default="datasets/dig_default", help="preprocessed dataset (default datasets/dig_default)")
     m.add_argument("--weights", default=None, help="folder of {class}_sdf/_skinning files (default: shipped)")

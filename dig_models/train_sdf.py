@@ -277,7 +277,7 @@ def train_sdf(cfg: SdfTrainConfig, data_dir: str | Path, run_dir: str | Path, ou
 
 # ---------------------------------------------------------------------- CLI
 def register_train(tsub) -> None:
-    """``dig train sdf`` (this module) and ``dig train blend|deform`` (:mod:`dig_models.train_skinning`)."""
+    """Add ``dig train sdf``."""
     p = tsub.add_parser("sdf", help="garment SDF auto-decoder of one class (paper Sec. 3.1)")
     p.add_argument("--garment", required=True, choices=("upper", "lower"))
     p.add_argument("--data", default=str(DEFAULT_DATA), help=f"preprocessed dataset (default {DEFAULT_DATA})")

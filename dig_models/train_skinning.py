@@ -491,14 +491,15 @@ def train_deform(cfg: DeformTrainConfig, data_dir, run_dir, out, blend_path, bod
 
 # ---------------------------------------------------------------------- CLI
 def register_train(tsub) -> None:
-    """``dig train blend``, ``dig train deform`` and ``dig train ensemble``."""
-    for name, helptext in (("blend", "skinning weight field w(x) of one class (KL to w̄, paper Eq. 9)"),
-                           ("deform", "pose displacement Δx_θ of one class (L_deform + L_interp + L_order)")):
+    """``dig train weights`` (w(x)), ``dig train displacement`` (Δx_θ) and ``dig train ensemble``."""
+    for name, run_dir, helptext in (
+            ("weights", "blend", "skinning weight field w(x) of one class (KL to w̄, paper Eq. 9)"),
+            ("displacement", "deform", "pose displacement Δx_θ of one class (L_deform + L_interp + L_order)")):
         p = tsub.add_parser(name, help=helptext)
         p.add_argument("--garment", required=True, choices=("upper", "lower"))
         p.add_argument("--data", default=str(DEFAULT_DATA), help=f"preprocessed dataset (default {DEFAULT_DATA})")
         p.add_argument("--out", default=None, help="weights file (default: see below)")
-        p.add_argument("--run-dir", default=None, help=f"checkpoints and logs (default runs/{name}_CLASS)")
+        p.add_argument("--run-dir", default=None, help=f"checkpoints and logs (default runs/{run_dir}_CLASS)")
         p.add_argument("--steps", type=int, default=2000)
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--body", default="anny", help="body model spec of the dataset (default anny)")
@@ -508,11 +509,11 @@ def register_train(tsub) -> None:
                        help="stop after this many seconds (checkpoint + weights written; --resume continues)")
         p.add_argument("--max-garments", type=int, default=0,
                        help="train on the first N garments of the class, by id (default 0: all)")
-        if name == "blend":
+        if name == "weights":
             p.add_argument("--width", type=int, default=BlendTrainConfig.weight_width, help="w(x) hidden width")
             p.set_defaults(func=run_train_blend)
         else:
-            p.add_argument("--blend", default=None, help="w(x) file from `dig train blend` "
+            p.add_argument("--blend", default=None, help="w(x) file from `dig train weights` "
                                                          "(default runs/blend_CLASS/CLASS_skinning.safetensors)")
             p.add_argument("--width", type=int, default=DeformTrainConfig.pose_width, help="Δx_θ hidden width")
             p.add_argument("--pose-freqs", type=int, default=DeformTrainConfig.pose_freqs,
@@ -568,9 +569,9 @@ def build_ensemble(garment_class: str, members: list, out) -> dict:
 
 def add_ensemble_command(tsub) -> None:
     """``dig train ensemble``: average trained Δx_θ networks into one skinning file."""
-    p = tsub.add_parser("ensemble", help="one skinning file whose Δx_θ is the mean of several `dig train deform` files")
+    p = tsub.add_parser("ensemble", help="one skinning file whose Δx_θ is the mean of several `dig train displacement` files")
     p.add_argument("--garment", required=True, choices=("upper", "lower"))
-    p.add_argument("--members", nargs="+", required=True, help="skinning files of `dig train deform` (one w(x))")
+    p.add_argument("--members", nargs="+", required=True, help="skinning files of `dig train displacement` (one w(x))")
     p.add_argument("--out", required=True, help="weights file to write")
     p.add_argument("--run-dir", default=None, help="where summary.json goes (default: the --out folder)")
     p.set_defaults(func=run_train_ensemble)

@@ -393,15 +393,12 @@ def _cmd_eval_real(args) -> int:
     return 1 if failed else 0
 
 
-def register(sub) -> None:
-    """Add ``dig eval real`` under the ``dig eval`` group."""
-    import argparse
-
+def register_eval(esub) -> None:
+    """Add ``dig eval real`` to the ``dig eval`` group (:mod:`fitting.eval_commands`)."""
     from fitting.fit_command import add_fit_config_flags
 
-    group = next(a for a in sub.choices["eval"]._actions if isinstance(a, argparse._SubParsersAction))
-    p = group.add_parser("real", help="fit every person of a set of real photos; per-class IoU at full resolution, "
-                                      "with no-optimisation baselines")
+    p = esub.add_parser("real", help="fit every person of a set of real photos; per-class IoU at full resolution, "
+                                     "with no-optimisation baselines")
     p.add_argument("dir", help="folder of cases in the `dig batch` item layout")
     p.add_argument("--out", required=True, help="output folder (resumable)")
     p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated subset of {', '.join(VARIANTS)}")

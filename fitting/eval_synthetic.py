@@ -1,4 +1,4 @@
-"""`dig eval-synthetic`: fit rendered held-out garments and compare with the ground truth.
+"""`dig eval synthetic`: fit rendered held-out garments and compare with the ground truth.
 
 Held-out (TEST HARD) draped frames are rendered to CIHP label maps + cameras + keypoints
 (:mod:`fitting.synthetic`) and fitted three ways — the analogue of the paper's synthetic table:
@@ -140,6 +140,7 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
     and ``table.md`` over the items fitted in this call. ``max_yaw`` (degrees): each item's
     person is turned about the vertical by a seeded uniform angle in ±max_yaw (0: facing the
     camera, as the draped data are)."""
+    check_iters(iters, overrides)
     import torch
     from tqdm import tqdm
 
@@ -185,14 +186,14 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
     else:
         out_dir.mkdir(parents=True, exist_ok=True)
         _atomic_json(settings, wanted)
-    if iters:
+    if iters is not None:
         cfg = replace(cfg, iters=iters)
     camera = Camera(2.0 * resolution, 2.0 * resolution, resolution / 2, resolution / 2, resolution, resolution)
     items = list(enumerate(pick_frames(data_dir, n, seed)))
     if only is not None:
         items = [items[k] for k in sorted(set(only))]
     results = []
-    for k, (seq_id, frame) in tqdm(items, desc="eval-synthetic", unit="item"):
+    for k, (seq_id, frame) in tqdm(items, desc="eval synthetic", unit="item"):
         item = out_dir / "items" / f"{k:03d}_{seq_id}_f{frame:03d}"
         done = item / "results.json"
         rec = json.loads(done.read_text()) if done.exists() else None
@@ -277,7 +278,7 @@ def summarise(results: list[dict]) -> dict:
 
 
 def table_markdown(summary: dict, n: int) -> str:
-    lines = [f"# dig eval-synthetic ({n} items)", "",
+    lines = [f"# dig eval synthetic ({n} items)", "",
              "| method / garment | CD (×10⁻⁴) | centred CD (×10⁻⁴) | NC (%) | IR (%) | body MVE (mm) | centred MVE (mm) "
              "| mean IoU | s / fit | n |",
              "|---|---|---|---|---|---|---|---|---|---|"]
@@ -295,16 +296,27 @@ def table_markdown(summary: dict, n: int) -> str:
     return "\n".join(lines)
 
 
+def check_iters(iters: int | None, overrides: dict | None = None) -> None:
+    """Refuse a non-positive ``--iters`` or ``--set iters=N``, as `dig fit` does."""
+    if iters is not None and iters < 1:
+        raise ValueError(f"--iters must be >= 1, got {iters}")
+    if overrides and "iters" in overrides and overrides["iters"] < 1:
+        raise ValueError(f"--set iters must be >= 1, got {overrides['iters']}")
+
+
 def _cmd(args) -> int:
     variants = tuple(v for v in args.variants.split(",") if v)
     for v in variants:
         if v not in VARIANTS:
             raise ValueError(f"--variants: unknown fit {v!r}; expected some of {', '.join(VARIANTS)}")
+    check_iters(args.iters)  # before torch is imported
     from fitting.fit import config_overrides
 
+    overrides = config_overrides(args.set)
+    check_iters(args.iters, overrides)
     summary = run_eval(args.n, args.out, args.data, args.iters, args.seed, args.resolution, variants,
                        latent_search=not args.no_latent_search, surface_tracking=not args.no_surface_tracking,
-                       overrides=config_overrides(args.set), only=_item_numbers(args.items), max_yaw=args.max_yaw)
+                       overrides=overrides, only=_item_numbers(args.items), max_yaw=args.max_yaw)
     print(table_markdown(summary, summary["n_items"]))
     return 0
 
@@ -319,30 +331,13 @@ def _item_numbers(text: str | None) -> tuple[int, ...] | None:
         raise ValueError(f"--items {text!r}: expected comma-separated item numbers, e.g. 3,8") from None
 
 
-def register(sub) -> None:
-    """Add ``dig eval-synthetic`` and ``dig render-example`` to the CLI."""
-    e = sub.add_parser("render-example", help="render a draped dataset frame as a `dig fit` input (seg.png, camera, keypoints)")
-    e.add_argument("--data", default="datasets/dig_default")
-    e.add_argument("--sequence", required=True, help="sequence id in the dataset")
-    e.add_argument("--frame", type=int, default=-1)
-    e.add_argument("--out", required=True)
-    e.add_argument("--resolution", type=int, default=256)
-    e.add_argument("--add-garment", help="a sequence of the other garment class to put on the same body")
-
-    def render_example(args):
-        from fitting.synthetic import make_example
-
-        make_example(args.data, args.sequence, args.frame, args.out, args.resolution, add_garment=args.add_garment)
-        print(f"dig render-example: wrote {args.out}/seg.png, camera.json, keypoints.json, truth.npz")
-        return 0
-
-    e.set_defaults(func=render_example)
-
-    p = sub.add_parser("eval-synthetic", help="fit rendered held-out garments; CD/NC/IR/MVE vs a baseline")
+def register_eval(esub) -> None:
+    """Add ``dig eval synthetic`` to the ``dig eval`` group (:mod:`fitting.eval_commands`)."""
+    p = esub.add_parser("synthetic", help="fit rendered held-out garments; CD/NC/IR/MVE vs a baseline")
     p.add_argument("--n", type=int, default=20, help="number of rendered frames")
     p.add_argument("--out", required=True, help="output folder (resumable)")
     p.add_argument("--data", default="datasets/dig_default", help="dataset made by `dig data make`")
-    p.add_argument("--iters", type=int, help="iterations per fit (default: FitConfig.iters)")
+    p.add_argument("--iters", type=int, help="iterations per fit, >= 1 (default: FitConfig.iters)")
     p.add_argument("--resolution", type=int, default=256, help="rendered label-map size")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--items", metavar="K,K,...",

@@ -217,7 +217,7 @@ def make_example(data: str | Path, sequence: str, frame: int, out: str | Path, r
     fr = render_frame(body, betas, pose, transl, garments, camera, distance)
     save_frame(fr, out)
     (Path(out) / "source.json").write_text(json.dumps(
-        {"command": f"dig render-example --data {data} --sequence {sequence} --frame {frame} --out {out} "
+        {"command": f"dig example --data {data} --sequence {sequence} --frame {frame} --out {out} "
                     f"--resolution {resolution}" + (f" --add-garment {add_garment}" if add_garment else ""),
          "garments": sorted(garments), "family": seq.garment.get("family")},
         indent=2))

@@ -1,4 +1,5 @@
-"""The `dig` command line: doctor works, errors are one line with a non-zero exit."""
+"""The `dig` command line: doctor works, errors are one line with a non-zero exit, the command tree
+(`dig data|train|eval ...`) parses and the old spellings run with one line naming the new one."""
 import subprocess
 import sys
 from pathlib import Path
@@ -22,3 +23,94 @@ def test_doctor_reports_a_working_render():
 def test_unknown_command_fails():
     r = run("no-such-command")
     assert r.returncode != 0
+
+
+# ----------------------------------------------------------------- the command tree and its old spellings
+
+import pytest  # noqa: E402
+
+from fitting.cli import main  # noqa: E402
+
+TREE = {"data": ("garments", "make", "preprocess", "import-cloth3d", "show"),
+        "train": ("sdf", "weights", "displacement", "ensemble", "pose-prior"),
+        "eval": ("models", "synthetic", "real")}
+OLD = [(["preprocess"], "dig data preprocess"), (["cloth3d-import"], "dig data import-cloth3d"),
+       (["train", "blend"], "dig train weights"), (["train", "deform"], "dig train displacement"),
+       (["eval-synthetic"], "dig eval synthetic"), (["render-example"], "dig example")]
+
+
+def _help(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        main([*argv, "--help"])
+    out = capsys.readouterr()
+    return e.value.code, out.out, out.err
+
+
+def test_main_help_lists_the_tree_and_no_old_spelling(capsys):
+    code, out, _ = _help([], capsys)
+    assert code == 0
+    for name in ("data", "train", "eval", "fit", "batch", "doctor", "example"):
+        assert f"\n    {name} " in out, name
+    helps = {(): out}
+    for group, names in TREE.items():
+        code, helps[(group,)], _ = _help([group], capsys)
+        assert code == 0 and all(f"\n    {n}" in helps[(group,)] for n in names), (group, helps[(group,)])
+    for old, _ in OLD:  # no help lists an old spelling
+        assert f"\n    {old[-1]}" not in helps[tuple(old[:-1])]
+
+
+@pytest.mark.parametrize("argv", [["data", "preprocess"], ["data", "import-cloth3d"], ["train", "weights"],
+                                  ["train", "displacement"], ["eval", "synthetic"], ["eval", "real"], ["example"]])
+def test_new_spellings_parse(argv, capsys):
+    code, out, err = _help(argv, capsys)
+    assert code == 0 and out.startswith(f"usage: dig {' '.join(argv)} ") and err == ""
+
+
+@pytest.mark.parametrize("old,new", OLD)
+def test_old_spellings_run_the_new_command_with_one_line_naming_it(old, new, capsys):
+    code, out, err = _help(old, capsys)
+    assert code == 0 and out.startswith(f"usage: {new} ")
+    assert err == f"dig: `dig {' '.join(old)}` is now `{new}`\n"
+    code, out, err = _help(["-v", *old], capsys)  # after dig's own flags too
+    assert code == 0 and out.startswith(f"usage: {new} ") and err.count("\n") == 1
+
+
+def test_old_spelling_runs_its_command(tmp_path, capsys):
+    assert main(["preprocess", str(tmp_path / "missing")]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        "dig: `dig preprocess` is now `dig data preprocess`",
+        f"dig data preprocess: error: {tmp_path / 'missing'}: dataset folder not found"]
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["eval", "synthetic", "--iters", "0"], "--iters must be >= 1, got 0"),
+    (["eval", "synthetic", "--iters", "-5"], "--iters must be >= 1, got -5"),
+    (["eval-synthetic", "--iters", "0"], "--iters must be >= 1, got 0"),
+])
+def test_eval_synthetic_refuses_non_positive_iters_before_any_work(argv, message, tmp_path, capsys):
+    out = tmp_path / "eval"
+    assert main([*argv, "--out", str(out), "--data", str(tmp_path / "no_data")]) == 2
+    assert capsys.readouterr().err.splitlines()[-1] == f"dig eval synthetic: error: {message}"
+    assert not out.exists()
+
+
+def test_eval_synthetic_refuses_set_iters_zero(tmp_path, capsys):
+    out = tmp_path / "eval"
+    assert main(["eval", "synthetic", "--set", "iters=0", "--out", str(out)]) == 2
+    assert capsys.readouterr().err == "dig eval synthetic: error: --set iters must be >= 1, got 0\n"
+    assert not out.exists()
+
+
+def test_eval_synthetic_iters_check_imports_nothing_heavy():
+    r = subprocess.run([sys.executable, "-c", "import sys; from fitting.cli import main; "
+                        "rc = main(['eval', 'synthetic', '--iters', '0', '--out', 'unused']); "
+                        "print(rc, 'torch' in sys.modules)"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.stdout.split() == ["2", "False"], r.stderr
+
+
+@pytest.mark.parametrize("flags", [["--iters", "0"], ["--set", "iters=-1"]])
+def test_fit_benchmark_refuses_non_positive_iters(flags):
+    r = subprocess.run([sys.executable, "benchmarks/fit.py", *flags], cwd=ROOT, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 2 and r.stderr.startswith("benchmarks/fit.py: error: ") and "must be >= 1" in r.stderr
+    assert r.stderr.count("\n") == 1

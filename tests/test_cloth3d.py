@@ -203,13 +203,13 @@ def test_wrong_point_count_is_reported(smpl, sample, tmp_path):
 
 
 def test_cloth3d_import_command(sample, smpl_path, tmp_path, capsys):
-    """`dig cloth3d-import` writes a DIG sequence folder that the dataset reader loads back."""
+    """`dig data import-cloth3d` writes a DIG sequence folder that the dataset reader loads back."""
     from data.formats import load_index, load_sequence
     from fitting.cli import main
 
     d, tpl, faces, poses, transl, betas, frames = sample
     out = tmp_path / "ds"
-    argv = ["cloth3d-import", str(d), "--smpl", str(smpl_path), "--out", str(out)]
+    argv = ["data", "import-cloth3d", str(d), "--smpl", str(smpl_path), "--out", str(out)]
     assert main(argv) == 0
     seq = load_sequence(out / "01_01_s0_Tshirt")
     assert seq.garment["class"] == "upper" and seq.num_frames == 4
@@ -217,5 +217,5 @@ def test_cloth3d_import_command(sample, smpl_path, tmp_path, capsys):
     np.testing.assert_allclose(seq.frames["pose"], poses, atol=1e-5)
     assert np.linalg.norm(seq.template_vertices - tpl, axis=1).max() < 0.01
     assert [e["id"] for e in load_index(out)] == ["01_01_s0_Tshirt"]
-    assert main(["cloth3d-import", str(d), "--out", str(out)]) == 2
+    assert main(["data", "import-cloth3d", str(d), "--out", str(out)]) == 2
     assert "needs --smpl" in capsys.readouterr().err

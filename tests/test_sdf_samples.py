@@ -145,7 +145,7 @@ def test_preprocess_command_writes_and_resumes(anny, tmp_path, capsys):
     from fitting.cli import main
 
     root = _dataset(tmp_path / "ds", anny)
-    argv = ["preprocess", str(root), "--resolution", "48", "--epsilon", "0.035", "--skin-samples", "8"]
+    argv = ["data", "preprocess", str(root), "--resolution", "48", "--epsilon", "0.035", "--skin-samples", "8"]
     assert main(argv) == 0
     import json
 
@@ -172,7 +172,7 @@ def test_preprocess_command_bad_class(anny, tmp_path, capsys):
     from fitting.cli import main
 
     root = _dataset(tmp_path / "ds", anny, classes=("dress",))
-    assert main(["preprocess", str(root), "--resolution", "48", "--epsilon", "0.035"]) == 2
+    assert main(["data", "preprocess", str(root), "--resolution", "48", "--epsilon", "0.035"]) == 2
     err = capsys.readouterr().err
     assert "seq_00/garment.json" in err and "'dress'" in err
     assert not (root / "seq_00" / "preprocess.json").exists() and not (root / "seq_00" / "sdf_samples.npz").exists()
