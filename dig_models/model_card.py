@@ -43,17 +43,21 @@ def dataset_rows(data_dir: Path) -> tuple[list[str], dict]:
 
 
 def run_line(run_dir: Path) -> str | None:
+    from dig_models.commands import current_spelling  # a recorded command in today's spelling
+
     p = run_dir / "summary.json"
     if not p.is_file():
         return None
     s = json.loads(p.read_text())
     if s.get("stage") == "ensemble":
-        return (f"- `{s.get('command', '?')}` — Δx_θ is the mean of the {len(s['members'])} members' networks "
+        return (f"- `{current_spelling(s.get('command', '?'))}` — Δx_θ is the mean of the {len(s['members'])} members' networks "
                 f"(trained on {' and '.join(str(g) for g in s.get('garments', []))} garments; same w(x)) → `{s.get('out', '?')}`")
     return _summary_line(s, s.get("out", "?"))
 
 
 def _summary_line(s: dict, out: str) -> str:
+    from dig_models.commands import current_spelling  # a recorded command in today's spelling
+
     extra = [f"{s.get('garments')} garments"]
     if "train_frames" in s:
         extra.append(f"{s['train_frames']} train frames")
@@ -61,7 +65,7 @@ def _summary_line(s: dict, out: str) -> str:
         extra.append(f"{s['points']} target points")
     fin = ", ".join(f"{k} {v:.4g}" for k, v in s.get("final", {}).items())
     done = "complete" if s.get("complete", True) else "stopped early"
-    return (f"- `{s.get('command', '?')}` — {', '.join(extra)}; {s['steps']} steps ({done}) in "
+    return (f"- `{current_spelling(s.get('command', '?'))}` — {', '.join(extra)}; {s['steps']} steps ({done}) in "
             f"{s['seconds'] / 60:.1f} min on 1 thread of a 2-core CPU; last batch: {fin} → `{out}`")
 
 
@@ -106,7 +110,7 @@ def build(data_dir: Path, eval_dir: Path, runs: list[Path], weights: Path = SHIP
     lines += [f"| {f.name} | {f.stat().st_size / 1e6:.2f} MB |" for f in sorted(weights.glob("*.safetensors"))]
     table, totals = dataset_rows(data_dir)
     lines += ["", "## Data", "", f"`{data_dir}`, made by `dig data make` (its `config.json` records the settings) "
-              "and `dig preprocess` (256³, ε = 10 mm, μ = 2 mm, N = 1000); "
+              "and `dig data preprocess` (256³, ε = 10 mm, μ = 2 mm, N = 1000); "
               f"{totals['seconds_per_frame']:.2f} s per simulated frame on average; dropped frames "
               f"{totals['dropped']}.", ""] + table
     lines += ["", "Deform training uses the first 90 % of each train sequence's frames; TEST EASY is the last "

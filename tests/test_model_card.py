@@ -24,5 +24,8 @@ def test_weight_lines_list_every_recorded_training(tmp_path):
     assert len(lines) == 5
     assert lines[0].startswith("- `dig train sdf --garment upper`") and "1.0 min" in lines[0] and "upper_sdf" in lines[0]
     assert "99 target points" in lines[1] and "(its w(x))" in lines[1]
+    # recorded under the old spelling, written in today's
+    assert lines[1].startswith("- `dig train weights --garment upper`")
+    assert lines[2].startswith("- `dig train displacement --garment upper --seed 0`")
     assert "member 1 of 2" in lines[2] and "40 train frames" in lines[2] and "20.0 min" in lines[3]
     assert "mean of the 2 members" in lines[4]
