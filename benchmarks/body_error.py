@@ -1,4 +1,4 @@
-"""Where a fit's body error comes from: centred MVE of the ``ours`` fits of an eval-synthetic
+"""Where a fit's body error comes from: centred MVE of the ``ours`` fits of an eval synthetic
 folder, and the same with the true shape β or the true pose θ put in place of the fitted one.
 
     .venv/bin/python benchmarks/body_error.py EVAL_SYNTHETIC_DIR [--variant ours]
@@ -30,11 +30,11 @@ def main() -> int:
     from dig_models.metrics import mean_vertex_error
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("eval_dir", type=Path, help="a `dig eval-synthetic` folder")
+    p.add_argument("eval_dir", type=Path, help="a `dig eval synthetic` folder")
     p.add_argument("--variant", default="ours", help="the fit whose body is analysed (default ours)")
     a = p.parse_args()
     if not (a.eval_dir / "items").is_dir():
-        print(f"{a.eval_dir}: not a `dig eval-synthetic` folder (no items/)", file=sys.stderr)
+        print(f"{a.eval_dir}: not a `dig eval synthetic` folder (no items/)", file=sys.stderr)
         return 2
     body = load_body_model("anny")
     joints = [body.joint_index(n) for n in JOINTS]

@@ -1,6 +1,6 @@
-"""The lowest garment CD the shipped models can reach on an eval-synthetic folder: an oracle fit.
+"""The lowest garment CD the shipped models can reach on an eval synthetic folder: an oracle fit.
 
-For each item of a ``dig eval-synthetic`` folder, the garment's latent z is fitted not to the
+For each item of a ``dig eval synthetic`` folder, the garment's latent z is fitted not to the
 label map but to the simulated garment itself, by the 3D Chamfer distance between the posed
 garment (the ground-truth body fixed, everything else as in the image fit: extraction,
 draping, collision step) and the simulated mesh. No image fit can beat the CD this reaches with
@@ -130,7 +130,7 @@ def oracle(item: Path, garment: str, skinning: str, iters: int, lr: float, sampl
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("folder", help="a dig eval-synthetic --out folder with ours_gt_body and smplicit fits")
+    ap.add_argument("folder", help="a dig eval synthetic --out folder with ours_gt_body and smplicit fits")
     ap.add_argument("--iters", type=int, default=300)
     ap.add_argument("--lr", type=float, default=0.02, help="Adam step size of z, decayed to a tenth")
     ap.add_argument("--samples", type=int, default=8000, help="surface points per mesh in the oracle's loss")
@@ -142,7 +142,7 @@ def main() -> None:
     folder = Path(args.folder)
     items = sorted((folder / "items").glob("[0-9][0-9][0-9]_*"))
     if not items:
-        raise SystemExit(f"{folder}: no dig eval-synthetic items here (items/NNN_*)")
+        raise SystemExit(f"{folder}: no dig eval synthetic items here (items/NNN_*)")
     if args.items:
         try:
             keep = {int(k) for k in args.items.split(",")}

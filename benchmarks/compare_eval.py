@@ -1,4 +1,4 @@
-"""Per-item A/B of two `dig eval-synthetic` folders: mean IoU, centred body MVE, CD and IR of
+"""Per-item A/B of two `dig eval synthetic` folders: mean IoU, centred body MVE, CD and IR of
 each variant on the items both folders hold, their means, and on how many items B beats A.
 
     .venv/bin/python benchmarks/compare_eval.py A_DIR B_DIR [--variants ours,ours_gt_body]
@@ -29,7 +29,7 @@ METRICS = (("mean IoU", lambda r: statistics.mean(r["iou"].values()) if r.get("i
 def load_items(folder: Path) -> dict[str, dict]:
     items = folder / "items"
     if not items.is_dir():
-        raise SystemExit(f"{folder}: not a `dig eval-synthetic` folder (no items/)")
+        raise SystemExit(f"{folder}: not a `dig eval synthetic` folder (no items/)")
     out = {}
     for d in sorted(items.iterdir()):
         f = d / "results.json"

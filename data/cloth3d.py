@@ -27,7 +27,7 @@ root at the origin when ``transl = 0``; pose relative to the body model's canoni
 parameters are returned without it.
 
 :func:`to_sequence` turns the result into DIG's dataset layout (:mod:`data.formats`);
-``dig cloth3d-import`` does that for many samples.
+``dig data import-cloth3d`` does that for many samples.
 """
 from __future__ import annotations
 

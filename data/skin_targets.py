@@ -37,7 +37,7 @@ class SkinTargetConfig:
         n_surface: points on the pre-processed shell M_clean. (Default: 3000)
         n_near: points near M_clean, Gaussian σ = ``near_sigma``. (Default: 3000; with the
             template's ~4k vertices a garment gets ~10k points, whose N = 1000 closest-point
-            queries each are most of `dig preprocess`'s time)
+            queries each are most of `dig data preprocess`'s time)
         near_sigma: (Default: 0.02)
         chunk: points per batched query. (Default: 256)
         seed: (Default: 0)

@@ -69,7 +69,7 @@ def _shell(seq_path: Path, garment_class: str):
 
     path = seq_path / "mesh_clean.ply"
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: not found (run `dig preprocess`)")
+        raise FileNotFoundError(f"{path}: not found (run `dig data preprocess`)")
     m = trimesh.load(path, process=False)
     return denormalize(np.asarray(m.vertices, np.float64), garment_class), np.asarray(m.faces)
 
@@ -344,7 +344,7 @@ def evaluate(data_dir: Path, weights: Path, runs: Path, classes: list[str], body
             tab["order"] = {row: {**v, "file": str(p)} for (row, v), p in zip(t.items(), (abl, ref))}
         elif "order" in tables:
             tab["order_missing"] = (f"{abl if not abl.is_file() else ref} not found (train with "
-                                    f"`dig train deform --garment {cls} --lambda-order 0 --run-dir {abl.parent}`)")
+                                    f"`dig train displacement --garment {cls} --lambda-order 0 --run-dir {abl.parent}`)")
         res["classes"][cls] = tab
     res["seconds"] = round(time.time() - t0, 1)
     return res

@@ -105,7 +105,7 @@ def load_sdf(path: str | Path) -> tuple[GarmentSDF, torch.Tensor, dict]:
 
 def load_skinning(path: str | Path) -> tuple[GarmentSkinning, dict]:
     """(model, metadata) from a skinning weights file."""
-    tensors, meta = _load(Path(path), "garment skinning", "train them with `dig train blend` and `dig train deform`")
+    tensors, meta = _load(Path(path), "garment skinning", "train them with `dig train weights` and `dig train displacement`")
     model = GarmentSkinning(SkinningConfig(**meta["config"]), with_pose_displacement=meta["with_pose_displacement"])
     model.load_state_dict(tensors)
     return model.eval(), meta

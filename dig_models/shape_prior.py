@@ -14,7 +14,7 @@ proportions are uniform. The energy therefore combines
 * ``gauss``: ‖β − β̄‖² / (2 σ²), a pull to the typical adult β̄ (age phenotype 0.75,
   the fit's initial body and the centre of the training bodies). Centred at β = 0 (age phenotype 0.5, a 13-year-old) it pulled fitted
   adults younger, i.e. smaller and, to keep their silhouette, nearer the camera: 0.2–0.33 m
-  too near on 4 ``dig eval-synthetic`` items.
+  too near on 4 ``dig eval synthetic`` items.
 
 Energy per body, (B,); differentiable in β.
 
@@ -23,7 +23,7 @@ distribution of the bodies the garment models were trained on (``data.make.body_
 and the box; the height term is off (``w_height`` 0). From one image, body size and camera
 distance trade off, so the prior decides the size: Anny's WHO calibration puts an adult's
 height phenotype near 0.4 with a spread of ~0.05, and pulled fitted bodies shorter and, to keep
-their silhouette, nearer the camera. On 4 ``dig eval-synthetic`` items (body fitted from a
+their silhouette, nearer the camera. On 4 ``dig eval synthetic`` items (body fitted from a
 perturbed start) turning it off and σ 1.5 → 0.5 gave body MVE 170 / 81 / 214 / 120 mm instead of
 299 / 149 / 349 / 117, and garment CD 274 / 66 / 373 / 375 instead of 1056 / 163 / 1340 / 75
 (×10⁻⁴ m²). Set ``w_height`` 1 for photos of people whose heights follow that calibration.

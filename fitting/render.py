@@ -34,7 +34,7 @@ reversed copy of the mesh ``BACK_OFFSET`` behind it (along the vertex normals), 
 black, takes none of the silhouette samples, and carries no gradient (so it costs a scene update
 of its triangles, ~75 ms per render and backward for two 6k-face garments at 192²; the fit uses it
 for its final masks, not while optimising: ``FitConfig.two_sided_garments``). Measured on
-the 20 items of ``dig eval-synthetic --n 20`` (at b15ed6a): one-sided, 2.2 % of the simulated
+the 20 items of ``dig eval synthetic --n 20`` (at b15ed6a): one-sided, 2.2 % of the simulated
 garments' visible pixels (up to 13.7 % on a pair of shorts seen from below) were back faces
 rendered as background, and 0.5–5.4 % of the fitted garments'.
 

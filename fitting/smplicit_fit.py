@@ -28,7 +28,7 @@ What the paper leaves open, decided here:
 * d_max = ``D_MAX`` in the SDF's normalised units (0.1 × 0.62 m ≈ 6 cm).
 
 Used by :class:`fitting.fit.Fitter` when ``FitConfig.garment_loss = 'smplicit'`` (body
-fixed, closest-vertex skinning): ``dig eval-synthetic``'s ``smplicit`` variant.
+fixed, closest-vertex skinning): ``dig eval synthetic``'s ``smplicit`` variant.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""`dig eval-synthetic` on a one-item dataset: every requested fit is evaluated against the
+"""`dig eval synthetic` on a one-item dataset: every requested fit is evaluated against the
 truth, and a rerun fits only the variants an item lacks."""
 import json
 

@@ -126,7 +126,7 @@ def test_ensemble_drapes_with_the_mean_displacement_and_round_trips(anny_body, t
     for p in b.pose_displacement.encoder.parameters():  # a different second network
         torch.nn.init.normal_(p, std=0.3)
     for name, m in (("a", a), ("b", b)):
-        save_skinning(tmp_path / f"{name}.safetensors", m, "upper")  # fp16, as `dig train deform` writes
+        save_skinning(tmp_path / f"{name}.safetensors", m, "upper")  # fp16, as `dig train displacement` writes
     build_ensemble("upper", [tmp_path / "a.safetensors", tmp_path / "b.safetensors"], tmp_path / "e.safetensors")
     a, b = (load_skinning(tmp_path / f"{name}.safetensors")[0] for name in "ab")
     ens, meta = load_skinning(tmp_path / "e.safetensors")

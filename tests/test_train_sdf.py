@@ -3,7 +3,7 @@ resume equals an uninterrupted run, the file loads by name, bad inputs give one 
 
 :func:`build_tiny_dataset` is shared with the other trainer / evaluation tests: it writes
 sequence folders in the real layout (template, frames, garment.json, meta.json, DONE) and
-runs the real `dig preprocess` pipeline on them at a coarse resolution.
+runs the real `dig data preprocess` pipeline on them at a coarse resolution.
 """
 import json
 from pathlib import Path

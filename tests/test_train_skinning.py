@@ -1,5 +1,5 @@
-"""Skinning losses (KL, L_interp, L_order) with known answers, and `dig train blend` /
-`dig train deform` end to end on a tiny synthetic dataset."""
+"""Skinning losses (KL, L_interp, L_order) with known answers, and `dig train weights` /
+`dig train displacement` end to end on a tiny synthetic dataset."""
 import numpy as np
 import pytest
 import torch
