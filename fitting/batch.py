@@ -16,8 +16,9 @@ Output DIR::
     DIR/.lock          flock held by the running driver: one driver per DIR
 
 Who writes what: the driver reads each item's input files and sends their *bytes* to a
-worker (a local process or a Ray task, possibly on another machine); the worker fits in a
-private temporary folder and returns the output files' bytes; only the driver writes DIR.
+worker (:mod:`fitting.batch_jobs`: a local process or a Ray task, possibly on another
+machine); the worker fits in a private temporary folder and returns the output files' bytes;
+only the driver writes DIR.
 An item is committed by writing its files and, last, ``batch.json`` into a hidden
 ``DIR/.partial/`` folder, then renaming that folder to ``DIR/<item>`` (one atomic rename),
 so ``DIR/<item>`` exists only complete. A rerun skips items whose marker exists and retries
@@ -32,13 +33,13 @@ import json
 import logging
 import os
 import shutil
-import tempfile
 import time
-import traceback
 import uuid
 from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
+
+from fitting.batch_jobs import FitJob, cores, exit_with_parent, failure, fit_payload
 
 logger = logging.getLogger(__name__)
 
@@ -59,27 +60,6 @@ class BatchItem:
     files: dict = field(default_factory=dict)     # role -> Path
     options: dict = field(default_factory=dict)   # subset of ITEM_OPTIONS
     error: str | None = None                      # found while listing: the item fails without a fit
-
-
-@dataclass(frozen=True)
-class FitJob:
-    """Fit options shared by every item (the `dig fit` flags); item.json may override some."""
-
-    labels: str = "cihp"
-    garments: str = "auto"
-    iters: int | None = None
-    resolution: int = 256
-    seed: int = 0
-    device: str = "auto"
-    body: str = "anny"
-    weights: str | None = None
-    skinning: str = "learned"
-    collision_margin: float | None = None  # None: FitConfig's default
-    latent_search: bool = True
-    pose_space: str | None = None  # None: FitConfig's default
-    deterministic: bool = False
-    choose_after: str = "body"
-    overrides: tuple = ()  # --set FIELD=VALUE strings
 
 
 # ---------------------------------------------------------------------------------------------
@@ -211,114 +191,6 @@ def list_items(source: str | Path) -> list[BatchItem]:
             raise ValueError(f"{source}: item name {it.name!r} appears twice")
         seen.add(it.name)
     return items
-
-
-# ---------------------------------------------------------------------------------------------
-# The worker side: bytes in, bytes out (runs in a local process or a Ray task)
-
-_WORKER: dict = {}  # cache: threads already configured in this process
-
-
-def setup_worker(threads: int, device: str = "auto") -> None:
-    """Limit torch and Dr.Jit to ``threads`` threads in this process (once)."""
-    if _WORKER.get("threads") == threads:
-        return
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = str(threads)
-    import torch
-
-    torch.set_num_threads(threads)
-    from fitting.backend import init_mitsuba
-
-    init_mitsuba(device)
-    import drjit as dr
-
-    dr.set_thread_count(threads)  # Dr.Jit's LLVM pool would otherwise use every core of the machine
-    _WORKER["threads"] = threads
-
-
-def exit_with_parent(parent_pid: int, interval: float = 0.5) -> None:
-    """Pool initializer: end this worker when the driver dies (``kill -9`` leaves no orphans).
-
-    A pool worker blocked on its task queue never notices a dead parent by itself, so a
-    daemon thread polls the parent pid.
-    """
-    import threading
-
-    def watch():
-        while os.getppid() == parent_pid:
-            time.sleep(interval)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="dig-batch-parent-watch", daemon=True).start()
-
-
-def fit_payload(name: str, payload: dict, options: dict, job: FitJob, threads: int = 1) -> dict:
-    """Fit one item from its input bytes; never raises for a bad item.
-
-    Args:
-        payload: role -> (original path, file bytes), as read by the driver.
-        options: per-item overrides (:data:`ITEM_OPTIONS`).
-
-    Returns:
-        dict with ``item``, ``status`` ('ok' or 'failed'), ``error`` (one line, naming the
-        original file), ``iou`` (class -> IoU), ``seconds``, ``files`` (output name -> bytes),
-        ``log`` (text).
-    """
-    t0 = time.perf_counter()
-    log = io.StringIO()
-    handler = logging.StreamHandler(log)
-    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-    root = logging.getLogger()
-    root.addHandler(handler)
-    old_level = root.level
-    root.setLevel(logging.INFO)
-    tmp = Path(tempfile.mkdtemp(prefix="dig-batch-"))
-    renames = {}
-    try:
-        logger.info("item %s on %s (pid %d, %d threads): options %s", name, os.uname().nodename, os.getpid(),
-                    threads, options)
-        setup_worker(threads, job.device)
-        from fitting.fit_command import fit_config, read_inputs, run_fit
-
-        local = {}
-        for role, (orig, data) in payload.items():
-            p = tmp / "in" / role / Path(orig).name
-            p.parent.mkdir(parents=True)
-            p.write_bytes(data)
-            local[role] = str(p)
-            renames[str(p)] = orig
-        opt = {**{"labels": job.labels, "garments": job.garments, "seed": job.seed, "iters": job.iters,
-                  "resolution": job.resolution}, **options}
-        inputs = read_inputs(local["seg"], opt["labels"], local.get("photo"), local.get("inst"), opt.get("person"),
-                             local.get("keypoints"), local.get("camera"), None, opt["garments"])
-        inputs = replace(inputs, source=payload["seg"][0])
-        cfg = fit_config(opt["iters"], opt["resolution"], opt["seed"], job.collision_margin, job.latent_search,
-                         job.pose_space, job.deterministic, job.choose_after, job.overrides)
-        result = run_fit(inputs, str(tmp / "out"), cfg, job.body, job.device, job.weights, job.skinning,
-                         show_progress=False)
-        files = {p.name: p.read_bytes() for p in sorted((tmp / "out").iterdir()) if p.is_file()}
-        iou = {k: float(v) for k, v in result.iou.items()}
-        logger.info("item %s: IoU %s; fit %.1f s", name, iou, result.seconds["total_s"])
-        return {"item": name, "status": "ok", "error": None, "iou": iou, "seconds": time.perf_counter() - t0,
-                "files": files, "log": log.getvalue()}
-    except Exception as e:  # noqa: BLE001 - failure isolation: any error of one item is that item's failure
-        line = " ".join(str(e).split()) or type(e).__name__
-        for local_path, orig in renames.items():  # name the user's file, not the worker's copy
-            line = line.replace(local_path, orig)
-        logger.info("item %s failed:\n%s", name, traceback.format_exc())
-        return {"item": name, "status": "failed", "error": line, "iou": {}, "seconds": time.perf_counter() - t0,
-                "files": {}, "log": log.getvalue()}
-    finally:
-        root.removeHandler(handler)
-        root.setLevel(old_level)
-        shutil.rmtree(tmp, ignore_errors=True)
-
-
-def failure(name: str, error: str, seconds: float = 0.0, log: str = "") -> dict:
-    """A result dict for an item that failed outside :func:`fit_payload`."""
-    return {"item": name, "status": "failed", "error": error, "iou": {}, "seconds": seconds, "files": {},
-            "log": log or f"{error}\n"}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -485,13 +357,6 @@ class BatchSummary:
         s = (f"{out}: {len(self.ok) + len(self.skipped)} ok ({len(self.ok)} fitted, {len(self.skipped)} skipped "
              f"as complete), {len(self.failed)} failed; {self.seconds:.1f} s, {rate:.1f} items/min")
         return s + (f"; errors in {Path(out) / 'failures.jsonl'}" if self.failed else "")
-
-
-def cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # macOS
-        return os.cpu_count() or 1
 
 
 def _payload(it: BatchItem) -> dict:

@@ -1,14 +1,14 @@
 """Ray back end of `dig batch`: one Ray task per item, results returned to the driver.
 
 Tasks get the item's input *bytes* and return the output files' bytes
-(:func:`fitting.batch.fit_payload`), so workers on other machines need only the package
+(:func:`fitting.batch_jobs.fit_payload`), so workers on other machines need only the package
 (and ``--weights``, when given), not the driver's files; the driver alone writes DIR.
 """
 from __future__ import annotations
 
 import logging
 
-from fitting.batch import cores, failure, fit_payload
+from fitting.batch_jobs import cores, failure, fit_payload
 
 logger = logging.getLogger(__name__)
 
