@@ -57,9 +57,10 @@ def main() -> None:
     import torch
 
     from fitting.batch import FitJob, cores, list_items, run_batch
+    from fitting.fit_command import FitFlags
 
     torch.set_num_threads(1)
-    job = FitJob(labels="simple", iters=args.iters, resolution=args.resolution)
+    job = FitJob(labels="simple", fit=FitFlags(iters=args.iters, resolution=args.resolution))
     with tempfile.TemporaryDirectory(prefix="dig-bench-batch-") as tmp:
         tmp = Path(tmp)
         make_items(tmp / "in", args.items)

@@ -207,6 +207,33 @@ def keypoint_error(fitter, result, keypoints) -> float | None:
     return float(np.linalg.norm(uv[idx] - keypoints.xy[keep], axis=-1).mean())
 
 
+@dataclass(frozen=True)
+class FitFlags:
+    """The fit flags of `dig fit`, `dig batch` and `dig eval real` (:func:`add_fit_config_flags`)
+    as values; None: FitConfig's default. ``overrides``: the ``--set FIELD=VALUE`` strings, last."""
+
+    iters: int | None = None
+    resolution: int = 256
+    seed: int = 0
+    collision_margin: float | None = None
+    latent_search: bool = True
+    pose_space: str | None = None
+    pose_choice: str | None = None
+    deterministic: bool = False
+    overrides: tuple[str, ...] = ()
+
+    @classmethod
+    def from_args(cls, args) -> "FitFlags":
+        """The flags :func:`add_fit_config_flags` declared, from parsed arguments."""
+        return cls(args.iters, args.resolution, args.seed, args.collision_margin, not args.no_latent_search,
+                   args.pose_space, args.pose_choice, args.deterministic, tuple(args.set))
+
+    def config(self):
+        """The validated FitConfig (raises ValueError naming the flag)."""
+        return fit_config(self.iters, self.resolution, self.seed, self.collision_margin, self.latent_search,
+                          self.pose_space, self.deterministic, self.pose_choice, self.overrides)
+
+
 def fit_config(iters: int | None = None, resolution: int = 256, seed: int = 0,
                collision_margin: float | None = None, latent_search: bool = True, pose_space: str | None = None,
                deterministic: bool = False, pose_choice: str | None = None, overrides: list[str] | tuple = ()):
@@ -250,7 +277,10 @@ class _Renamed(argparse.Action):
 
 
 def add_fit_config_flags(p) -> None:
-    """The flags :func:`fit_config` reads, shared by `dig fit` and `dig batch`."""
+    """The fit flags (:class:`FitFlags`), declared once for `dig fit`, `dig batch` and `dig eval real`."""
+    p.add_argument("--iters", type=int, help="total iterations per fit (default: FitConfig.iters)")
+    p.add_argument("--resolution", type=int, default=256, help="longest side of the rendered masks")
+    p.add_argument("--seed", type=int, default=0, help="the render noise's seed")
     p.add_argument("--collision-margin", type=float, default=None,
                    help="push draped garment points out of the body to this clearance, metres; 0: off "
                         "(default: FitConfig.collision_margin, 4 mm)")
@@ -279,8 +309,7 @@ def _cmd_fit(args) -> int:
         raise ValueError(f"{out}: output folder is not empty (use --overwrite to replace its files)")
     inputs = read_inputs(args.seg, args.labels, args.image, args.instances, args.person, args.keypoints, args.camera,
                          args.body_init, args.garments)
-    cfg = fit_config(args.iters, args.resolution, args.seed, args.collision_margin, not args.no_latent_search,
-                     args.pose_space, args.deterministic, args.pose_choice, args.set)
+    cfg = FitFlags.from_args(args).config()
     result = run_fit(inputs, args.out, cfg, args.body, args.device, args.weights, args.skinning)
     ious = ", ".join(f"{k} {v:.3f}" for k, v in result.iou.items())
     print(f"dig fit: {args.out}: IoU {ious}; {result.seconds['total_s']:.1f} s "
@@ -304,9 +333,6 @@ def register(sub) -> None:
     p.add_argument("--camera", help='CAMERA.json {"fx","fy","cx","cy","width","height"}; default: f = 1.2 × longer side, focal fitted')
     p.add_argument("--body-init", help="JSON with betas / pose / transl to start from")
     p.add_argument("--garments", default="auto", help="auto, upper, lower or upper,lower")
-    p.add_argument("--iters", type=int, help="total iterations (default: FitConfig.iters)")
-    p.add_argument("--resolution", type=int, default=256, help="longest side of the rendered masks")
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="Mitsuba device")
     p.add_argument("--body", default="anny", help="body model: anny or smpl:PATH")
     p.add_argument("--weights", help="folder with {class}_sdf/_skinning.safetensors (default: shipped)")

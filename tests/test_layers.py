@@ -22,7 +22,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
     "geometry": ("dig_models.geometry", "dig_models.geometry.mesh_queries", "dig_models.garment_space"),
     "body": ("dig_models.body", "dig_models.body.base", "dig_models.body.lbs", "dig_models.body.anny_body",
              "dig_models.body.smpl_body"),
-    "data": ("data.formats", "data.formats.index", "data.formats.mesh", "data.formats.sequence", "data.mesh_queries",
+    "data": ("data.formats", "data.formats.index", "data.formats.mesh", "data.formats.sequence",
              "data.garments", "data.drape", "data.cloth3d", "data.poses", "data.sdf_samples", "data.skin_targets",
              "data.make"),
     "models": ("dig_models.sdf", "dig_models.skinning", "dig_models.garment_model", "dig_models.meshing",
