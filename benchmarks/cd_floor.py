@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
 from dataclasses import replace
@@ -33,6 +32,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from dig_models.files import atomic_json  # noqa: E402
+from dig_models.garment_space import GARMENT_CLASSES  # noqa: E402
 from fitting.fit import FitConfig  # noqa: E402
 from fitting.fit_command import build_fitter, read_inputs  # noqa: E402
 
@@ -169,15 +170,13 @@ def main() -> None:
             t = time.perf_counter()
             row[k] = oracle(item, garment, k, args.iters, args.lr, args.samples, args.trace)
             row[k]["seconds"] = time.perf_counter() - t
-            tmp = out_file.with_name(out_file.name + ".tmp")
-            tmp.write_text(json.dumps(record, indent=2))
-            os.replace(tmp, out_file)
+            atomic_json(out_file, record, indent=2)
         print(f"{item.name:44} {garment:7}" + "".join(
             f" {row[k]['start']:12.2f} {row[k]['oracle']:13.2f}" if k in row else f" {'–':>12} {'–':>13}"
             for k in kinds), flush=True)
     rows = [done[p.name] for p in items if p.name in done]
     print()
-    for garment in ("upper", "lower"):
+    for garment in GARMENT_CLASSES:
         rs = [r for r in rows if r["garment"] == garment and all(k in r for k in kinds)]
         if not rs:
             continue

@@ -41,7 +41,7 @@ import torch
 
 PC2_SIGN = b"POINTCACHE2\0"
 _PC2_HEADER = struct.Struct("<12siiffi")  # sign, version, points, start frame, sample rate, samples
-GARMENT_CLASSES = {"Tshirt": "upper", "Top": "upper", "Trousers": "lower", "Skirt": "lower"}
+CLOTH3D_CLASSES = {"Tshirt": "upper", "Top": "upper", "Trousers": "lower", "Skirt": "lower"}
 REST_HIP_ANGLE = 0.15  # rad about z, CLOTH3D's T-pose (left hip +, right hip −)
 # SMPL's frame (y up) → CLOTH3D's (z up): the root rotation by π/2 about x in CLOTH3D's T-pose
 R_ZUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
@@ -109,13 +109,6 @@ def read_obj(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     if f.min() < 0 or f.max() >= len(v):
         raise ValueError(f"{path}: face indices outside 1..{len(v)}")
     return v, f
-
-
-def write_obj(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> None:
-    """Plain OBJ (vertices and 1-based triangles)."""
-    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in np.asarray(vertices, float)]
-    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in np.asarray(faces, int)]
-    Path(path).write_text("\n".join(lines) + "\n")
 
 
 def _to_plain(obj):
@@ -316,7 +309,7 @@ def read_sample(sample_dir: str | Path, garment: str, body, smoothing: float = 0
     outfit = info["outfit"].get(garment, {}) if isinstance(info["outfit"], dict) else {}
     fabric = outfit.get("fabric", "") if isinstance(outfit, dict) else ""
     return Cloth3DGarment(
-        name=garment, garment_class=GARMENT_CLASSES.get(garment), fabric=str(fabric),
+        name=garment, garment_class=CLOTH3D_CLASSES.get(garment), fabric=str(fabric),
         template=template.astype(np.float32), faces=faces,
         frames=frames.astype(np.float32), betas=info["shape"][: body.num_betas].astype(np.float32),
         poses=smpl_to_dig_pose(local, body).astype(np.float32),

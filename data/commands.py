@@ -128,6 +128,7 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
     from data.formats import load_sequence
     from dig_models.body import load_body_model
+    from dig_models.files import atomic_write
 
     seq = load_sequence(args.seq)
     T = seq.num_frames
@@ -156,9 +157,9 @@ def _cmd_show(args: argparse.Namespace) -> int:
     img = np.concatenate([np.pad(p, ((0, h - p.shape[0]), (0, 0), (0, 0)), constant_values=255) for p in panels], 1)
     outp = Path(args.out)
     outp.parent.mkdir(parents=True, exist_ok=True)
-    tmp = outp.with_name(outp.stem + ".tmp" + (outp.suffix or ".png"))
-    if not cv2.imwrite(str(tmp), img):
+    ok, encoded = cv2.imencode(outp.suffix or ".png", img)
+    if not ok:
         raise RuntimeError(f"{args.out}: could not write the image")
-    tmp.replace(outp)
+    atomic_write(outp, encoded.tobytes())
     print(f"wrote {args.out} ({len(frames)} frames of {T})")
     return 0

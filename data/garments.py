@@ -21,8 +21,6 @@ Everything is driven by :class:`GarmentParams`, sampled reproducibly from a seed
 """
 from __future__ import annotations
 
-import json
-import os
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -411,7 +409,7 @@ def write_garments(n: int, out: str | Path, seed: int = 0) -> list[Path]:
     """`dig data garments`: write ``n`` garments as OBJs plus ``garments.json`` of their parameters."""
     from tqdm import tqdm
 
-    from data.formats.mesh import save_obj
+    from dig_models.files import atomic_json, write_mesh
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -419,10 +417,8 @@ def write_garments(n: int, out: str | Path, seed: int = 0) -> list[Path]:
     for i, params in enumerate(tqdm(generate_set(n, seed), desc="garments", unit="garment")):
         v, f = make_garment(params)
         p = out / f"{i:03d}_{params.family}.obj"
-        save_obj(p, v, f)
+        write_mesh(p, v, f)
         paths.append(p)
         records.append({"file": p.name, "num_vertices": len(v), **params_to_json(params)})
-    tmp = out / "garments.json.tmp"
-    tmp.write_text(json.dumps(records, indent=1))
-    os.replace(tmp, out / "garments.json")
+    atomic_json(out / "garments.json", records, indent=1)
     return paths

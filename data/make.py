@@ -33,6 +33,7 @@ from data.formats import SequenceData, easy_split_frames, save_index, save_seque
 from data.cloth3d import neutral_shape
 from data.garments import (LOWER_FAMILIES, UPPER_FAMILIES, belt_vertices, canonical_body, make_garment,
                            params_to_json, sample_params, shaped_canonical_body)
+from dig_models.files import atomic_json
 
 # settings added after a folder was started that leave its complete sequences as they are
 RESUME_DEFAULTS = {"drape": ("max_distance",), "make": ("min_frames",)}
@@ -252,9 +253,7 @@ def make_dataset(out: str | Path = DEFAULT_OUT, cfg: MakeConfig = CONFIGS["defau
         if old != new:
             raise ValueError(f"{cfg_path}: the folder holds a dataset made with another config; "
                              f"use another --out or delete the folder")
-    tmp = cfg_path.with_name("config.json.tmp")
-    tmp.write_text(json.dumps(config, indent=1))
-    tmp.replace(cfg_path)
+    atomic_json(cfg_path, config, indent=1)
     entries = plan(cfg)
     for stale in out.glob(".tmp_*"):  # half-written sequences of an interrupted run
         shutil.rmtree(stale)

@@ -20,11 +20,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import shutil
 import sys
 import time
 from pathlib import Path
+
+from dig_models.files import atomic_copy, atomic_json, atomic_npz, atomic_write
 
 OUTPUTS = ("sdf_samples.npz", "sdf_samples_noproc.npz", "skin_targets.npz", "mesh_initial.ply", "mesh_clean.ply")
 MARKER = "preprocess.json"
@@ -76,18 +76,10 @@ def _read_class(seq: Path) -> str:
     return cls
 
 
-def _atomic_copy(src: Path, dst: Path) -> None:
-    tmp = dst.with_name(dst.name + ".tmp")
-    shutil.copyfile(src, tmp)
-    os.replace(tmp, dst)
-
-
 def _write_ply(path: Path, vertices, faces) -> None:
     import trimesh
 
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(trimesh.Trimesh(vertices, faces, process=False).export(file_type="ply"))
-    os.replace(tmp, path)
+    atomic_write(path, trimesh.Trimesh(vertices, faces, process=False).export(file_type="ply"))
 
 
 _BODY_CACHE: dict = {}
@@ -131,11 +123,8 @@ def preprocess_sequence(seq: Path, opts: dict) -> dict:
     scfg = SkinTargetConfig(n_samples=opts["skin_samples"])
     pts, counts = garment_skin_points(verts, denormalize(res.clean_vertices.astype(np.float64), cls), res.initial_faces, scfg)
     st = skinning_targets(pts, MeshQuery(bv, bf), scfg.n_samples, scfg.top_k, scfg.chunk, scfg.seed, body_skinning_weights=bw)
-    tmp = seq / "skin_targets.npz.tmp"
-    with open(tmp, "wb") as fh:
-        np.savez(fh, points=pts, **st, body_skinning_weights=bw.astype(np.float32),
-                 **{k: np.int64(v) for k, v in counts.items()}, n_samples=np.int64(scfg.n_samples))
-    os.replace(tmp, seq / "skin_targets.npz")
+    atomic_npz(seq / "skin_targets.npz", points=pts, **st, body_skinning_weights=bw.astype(np.float32),
+               **{k: np.int64(v) for k, v in counts.items()}, n_samples=np.int64(scfg.n_samples))
     return {
         "class": cls, "ir_initial_percent": res.ir_initial, "ir_clean_percent": res.ir_clean,
         "ir_push_only_percent": res.ir_push_only,
@@ -148,9 +137,7 @@ def preprocess_sequence(seq: Path, opts: dict) -> dict:
 
 
 def _finish(seq: Path, record: dict) -> None:
-    tmp = seq / (MARKER + ".tmp")
-    tmp.write_text(json.dumps(record, indent=1))
-    os.replace(tmp, seq / MARKER)
+    atomic_json(seq / MARKER, record, indent=1)
 
 
 def _worker(args):
@@ -190,7 +177,7 @@ def run_preprocess(args) -> int:
     def done(seq: Path, rec: dict) -> None:
         for other in groups[key_of[seq]][1:]:
             for name in OUTPUTS:
-                _atomic_copy(seq / name, other / name)
+                atomic_copy(seq / name, other / name)
             _finish(other, {**rec, "copied_from": seq.name})
             records[other] = rec
             bar.update(1)
@@ -232,7 +219,7 @@ def run_cloth3d_import(args) -> int:
     import torch
     from tqdm import tqdm
 
-    from data.cloth3d import GARMENT_CLASSES, load_info, read_sample, to_sequence
+    from data.cloth3d import CLOTH3D_CLASSES, load_info, read_sample, to_sequence
     from data.formats import save_index, save_sequence
     from dig_models.body import load_body_model
 
@@ -253,14 +240,14 @@ def run_cloth3d_import(args) -> int:
         if spec not in bodies:
             bodies[spec] = load_body_model(f"smpl:{spec}", dtype=torch.float64)
         for garment in [g for g in info["outfit"] if g in wanted]:
-            if GARMENT_CLASSES.get(garment) is None:
+            if CLOTH3D_CLASSES.get(garment) is None:
                 skipped += 1
                 continue
             seq_id = f"{sample.name}_{garment}"
             if not (out / seq_id / "DONE").is_file():
                 save_sequence(out / seq_id, to_sequence(read_sample(sample, garment, bodies[spec]), sample.name,
                                                         f"smpl:{spec}"))
-            entries.append({"id": seq_id, "class": GARMENT_CLASSES[garment], "family": garment.lower(),
+            entries.append({"id": seq_id, "class": CLOTH3D_CLASSES[garment], "family": garment.lower(),
                             "split": "train", "num_frames": int(info["poses"].shape[1])})
     save_index(out / "index.json", entries, {"source": "cloth3d"})
     print(f"{out}: {len(entries)} CLOTH3D sequences ({skipped} garments of other classes skipped); "

@@ -24,12 +24,12 @@ needs ε larger than the marching-cubes step), μ = 2 mm.
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from dig_models.files import atomic_npz
 from dig_models.geometry.mesh_queries import MeshQuery, face_areas, interpenetration_ratio, vertex_normals
 from dig_models.garment_space import check_fits, garment_space, normalize
 
@@ -301,9 +301,6 @@ def save_samples(path: str | Path, samples: dict, garment_class: str, cfg: SdfSa
     normalisation and ε it was made with."""
     gs = garment_space(garment_class)
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **samples, garment_class=np.str_(garment_class), center=np.asarray(gs.center, np.float32),
-                 scale=np.float32(gs.scale), epsilon=np.float32(cfg.epsilon / gs.scale),
-                 resolution=np.int64(cfg.resolution))
-    os.replace(tmp, path)
+    atomic_npz(path, **samples, garment_class=np.str_(garment_class), center=np.asarray(gs.center, np.float32),
+               scale=np.float32(gs.scale), epsilon=np.float32(cfg.epsilon / gs.scale),
+               resolution=np.int64(cfg.resolution))

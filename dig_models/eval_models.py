@@ -29,13 +29,14 @@ files from the run folders of ``dig train`` (``runs/sdf_CLASS_VARIANT``, ``runs/
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from dig_models.files import atomic_json, atomic_write
 
 SDF_ROWS = (("w/o proc, w/o L_grad", "no-proc-no-grad"), ("w/o L_grad", "no-grad"), ("full", "full"))
 NC_SAMPLES = 10_000  # samples per surface for CD / NC here (metrics default 30k): 3× faster, ±0.1 % NC
@@ -350,21 +351,16 @@ def evaluate(data_dir: Path, weights: Path, runs: Path, classes: list[str], body
     return res
 
 
-def _write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def run_eval_models(args) -> int:
     from dig_models.body import load_body_model
     from dig_models.garment_model import weights_dir
+    from dig_models.garment_space import GARMENT_CLASSES
 
     torch.set_num_threads(1)
     classes = [c for c in args.garment.split(",") if c]
     for c in classes:
-        if c not in ("upper", "lower"):
-            raise ValueError(f"--garment: unknown class {c!r}; expected upper and/or lower")
+        if c not in GARMENT_CLASSES:
+            raise ValueError(f"--garment: unknown class {c!r}; expected some of {', '.join(GARMENT_CLASSES)}")
     if args.resolution < 17 or (args.resolution - 1) % 16:
         raise ValueError(f"--resolution must be 16k + 1 (e.g. 129, 257), got {args.resolution}")
     data = Path(args.data)
@@ -376,7 +372,7 @@ def run_eval_models(args) -> int:
             raise ValueError(f"--tables: unknown table {t!r}; expected some of {', '.join(TABLES)}")
     old = Path(args.out) / "eval_models.json" if args.out else None
     prev = None
-    if old is not None and old.is_file() and (set(tables) != set(TABLES) or set(classes) != {"upper", "lower"}):
+    if old is not None and old.is_file() and (set(tables) != set(TABLES) or set(classes) != set(GARMENT_CLASSES)):
         # keep the tables and classes not recomputed; this run's settings must match the report's
         # (checked before the evaluation, which takes minutes)
         prev = json.loads(old.read_text())
@@ -401,7 +397,7 @@ def run_eval_models(args) -> int:
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        _write(out / "eval_models.json", json.dumps(res, indent=1))
-        _write(out / "eval_models.md", md)
+        atomic_json(out / "eval_models.json", res, indent=1)
+        atomic_write(out / "eval_models.md", md)
         print(f"wrote {out / 'eval_models.md'} and {out / 'eval_models.json'}", file=sys.stderr)
     return 0

@@ -22,13 +22,13 @@ from pathlib import Path
 
 import torch
 
-from dig_models.garment_space import denormalize, garment_space
+from dig_models.files import atomic_path
+from dig_models.garment_space import GARMENT_CLASSES, denormalize, garment_space
 from dig_models.meshing import ExtractedMesh, MeshingConfig, extract_mesh
 from dig_models.sdf import GarmentSDF, GarmentSDFConfig
 from dig_models.skinning import GarmentSkinning, SkinningConfig
 
 SHIPPED_DIR = Path(__file__).resolve().parent / "weights" / "garments"
-GARMENT_CLASSES = ("upper", "lower")
 FORMAT_VERSION = 1
 
 
@@ -55,9 +55,8 @@ def _save(path: Path, tensors: dict[str, torch.Tensor], meta: dict, half: bool) 
     path.parent.mkdir(parents=True, exist_ok=True)
     t = {k: (v.detach().cpu().half() if half and v.is_floating_point() else v.detach().cpu()).contiguous()
          for k, v in tensors.items()}
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(t, str(tmp), metadata={"dig": json.dumps({**meta, "format_version": FORMAT_VERSION})})
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        save_file(t, str(tmp), metadata={"dig": json.dumps({**meta, "format_version": FORMAT_VERSION})})
 
 
 def _load(path: Path, what: str, hint: str) -> tuple[dict[str, torch.Tensor], dict]:

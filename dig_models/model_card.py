@@ -18,6 +18,8 @@ import json
 from collections import defaultdict
 from pathlib import Path
 
+from dig_models.files import atomic_write
+
 SHIPPED = Path(__file__).resolve().parent / "weights" / "garments"
 
 
@@ -147,9 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=SHIPPED / "MODEL_CARD.md")
     a = p.parse_args(argv)
     text = build(a.data, a.eval, a.runs, a.weights, a.notes, a.from_weights)
-    tmp = a.out.with_name(a.out.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(a.out)
+    atomic_write(a.out, text)
     print(f"wrote {a.out}")
     return 0
 

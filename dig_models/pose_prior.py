@@ -213,18 +213,17 @@ def random_joint_angle_poses(n: int, num_joints: int, max_angle: float = math.pi
 def save_pose_prior(prior: PosePrior, path: str | Path, extra: dict | None = None,
                     dtype: torch.dtype = torch.float32) -> None:
     """Write weights + config (in the safetensors metadata) atomically."""
-    import os
-
     from safetensors.torch import save_file
+
+    from dig_models.files import atomic_path
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().to(dtype).contiguous() for k, v in prior.state_dict().items()}
     meta = {"format_version": str(FORMAT_VERSION), "config": json.dumps(asdict(prior.config)),
             "info": json.dumps(extra or {})}
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata=meta)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=meta)
 
 
 def prior_file(spec: str) -> Path:

@@ -39,7 +39,9 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from dig_models.files import atomic_json, atomic_write
 from fitting.batch_jobs import FitJob, cores, exit_with_parent, failure, fit_payload
+from fitting.labels import DIG_CLASSES
 
 logger = logging.getLogger(__name__)
 
@@ -48,7 +50,6 @@ FILE_NAMES = {"seg": ("seg.png",), "photo": ("photo.jpg", "photo.png"), "inst": 
               "keypoints": ("keypoints.json",), "camera": ("camera.json",)}
 ITEM_OPTIONS = {"person": int, "labels": str, "garments": str, "seed": int, "iters": int, "resolution": int}
 MARKER = "batch.json"
-CLASSES = ("body", "upper", "lower")
 RESERVED = {"logs"}
 
 
@@ -259,12 +260,6 @@ def local_pool_results(tasks, fn, workers: int, initializer=None, initargs=()):
 # The driver: the only writer of DIR
 
 
-def _atomic_write(path: Path, data: bytes | str) -> None:
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    tmp.write_bytes(data.encode() if isinstance(data, str) else data)
-    os.replace(tmp, path)
-
-
 def read_marker(out: Path, name: str) -> dict | None:
     """The completion marker of ``out/name`` or None when the item is not complete."""
     try:
@@ -295,7 +290,7 @@ class BatchWriter:
 
     def commit(self, res: dict) -> None:
         name = res["item"]
-        _atomic_write(self.out / "logs" / f"{name}.log", res.get("log", ""))
+        atomic_write(self.out / "logs" / f"{name}.log", res.get("log", ""))
         if res["status"] == "ok":
             tmp = self.partial / f"{name}.{uuid.uuid4().hex[:8]}"
             tmp.mkdir()
@@ -304,11 +299,11 @@ class BatchWriter:
             marker = {"item": name, "status": "ok", "iou": res["iou"], "seconds": round(res["seconds"], 3),
                       "run": self.run_id, "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
                       "files": sorted(res["files"])}
-            _atomic_write(tmp / MARKER, json.dumps(marker, indent=1))  # last: the folder is complete
+            atomic_json(tmp / MARKER, marker, indent=1)  # last: the folder is complete
             dest = self.out / name
             if dest.exists():  # a folder without marker (not ours: ours appear complete); set it aside
                 shutil.move(str(dest), str(self.partial / f"{name}.stale.{uuid.uuid4().hex[:8]}"))
-            os.replace(tmp, dest)  # the commit: one rename
+            os.replace(tmp, dest)  # the commit: one folder rename (a file write would use dig_models.files)
             self.failures.pop(name, None)
         else:
             self.failures[name] = res["error"]
@@ -318,14 +313,14 @@ class BatchWriter:
     def write_tables(self) -> None:
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
-        w.writerow(["item", "status", *(f"iou_{c}" for c in CLASSES), "seconds"])
+        w.writerow(["item", "status", *(f"iou_{c}" for c in DIG_CLASSES), "seconds"])
         for it in self.items:
             r = self.rows.get(it.name, {"status": "pending", "iou": {}, "seconds": None})
-            w.writerow([it.name, r["status"], *(f"{r['iou'][c]:.4f}" if c in r["iou"] else "" for c in CLASSES),
+            w.writerow([it.name, r["status"], *(f"{r['iou'][c]:.4f}" if c in r["iou"] else "" for c in DIG_CLASSES),
                         "" if r["seconds"] is None else f"{r['seconds']:.2f}"])
-        _atomic_write(self.out / "summary.csv", buf.getvalue())
+        atomic_write(self.out / "summary.csv", buf.getvalue())
         lines = "".join(json.dumps({"item": n, "error": e}) + "\n" for n, e in self.failures.items())
-        _atomic_write(self.out / "failures.jsonl", lines)
+        atomic_write(self.out / "failures.jsonl", lines)
 
     def close(self) -> None:
         shutil.rmtree(self.partial, ignore_errors=True)

@@ -29,19 +29,20 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import time
 import traceback
-import uuid
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from dig_models.files import atomic_json, atomic_write
+from fitting.labels import DIG_CLASSES
+
 logger = logging.getLogger(__name__)
 
 VARIANTS = ("fit", "fit_no_keypoints", "placed", "placed_no_keypoints")
-SCORE_CLASSES = ("body", "upper", "lower", "person")
+SCORE_CLASSES = (*DIG_CLASSES, "person")
 SKIRT_DRESS_IDS = {"cihp": (6, 12), "lip": (6, 12), "atr": (5, 7), "simple": ()}
 
 
@@ -91,12 +92,6 @@ def list_cases(root: str | Path) -> list[RealCase]:
     return cases
 
 
-def _atomic_text(path: Path, text: str | bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    tmp.write_bytes(text.encode() if isinstance(text, str) else text)
-    os.replace(tmp, path)
-
-
 def fit_person(case: RealCase, person: int, variant: str, out_dir: Path, config, **fit_kw) -> dict:
     """Run one fit into ``out_dir`` unless its report is there; returns its report.json (or
     ``{"error": line}``)."""
@@ -139,7 +134,7 @@ def render_people(fit_dirs: list[Path], width: int, height: int, spp: int = 16) 
         cam0 = cam0 or cam
         s = torch.tensor([cam.fx / cam0.fx, cam.fy / cam0.fy, 1.0])
         shift = torch.tensor([(cam.cx - cam0.cx) / cam0.fx, (cam.cy - cam0.cy) / cam0.fy])
-        for label, name in enumerate(("body", "upper", "lower")):
+        for label, name in enumerate(DIG_CLASSES):
             if not (d / f"{name}.obj").is_file():
                 continue
             m = trimesh.load(d / f"{name}.obj", process=False, force="mesh")
@@ -361,14 +356,14 @@ def run_eval_real(root: str, out: str, config, variants=VARIANTS, tolerance: flo
                     summary[f"{name}|{subset}"] = summarise(sel)
     doc = {"root": str(root), "config": {k: v for k, v in vars(config).items()}, "summary": summary,
            "cases": case_rows}
-    _atomic_text(out / "eval_real.json", json.dumps(doc, indent=2))
-    _atomic_text(out / "eval_real.md", markdown(summary, case_rows, str(root)))
+    atomic_json(out / "eval_real.json", doc, indent=2)
+    atomic_write(out / "eval_real.md", markdown(summary, case_rows, str(root)))
     if tiles:
         import io
 
         buf = io.BytesIO()
         Image.fromarray(np.clip(contact_sheet(tiles), 0, 255).astype(np.uint8)).save(buf, format="PNG")
-        _atomic_text(out / "contact_sheet.png", buf.getvalue())
+        atomic_write(out / "contact_sheet.png", buf.getvalue())
     return doc
 
 

@@ -31,20 +31,15 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from dig_models.files import atomic_json
+
 VARIANTS = ("ours", "ours_gt_body", "baseline", "smplicit", "ours_no_init")
 DEFAULT_VARIANTS = VARIANTS[:4]  # ours_no_init on request (``--variants``): the issue's table has four
-
-
-def _atomic_json(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
 
 
 def pick_frames(data_dir: Path, n: int, seed: int) -> list[tuple[str, int]]:
@@ -185,7 +180,7 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
                                  f"{value}; use another --out")
     else:
         out_dir.mkdir(parents=True, exist_ok=True)
-        _atomic_json(settings, wanted)
+        atomic_json(settings, wanted, indent=2)
     if iters is not None:
         cfg = replace(cfg, iters=iters)
     camera = Camera(2.0 * resolution, 2.0 * resolution, resolution / 2, resolution / 2, resolution, resolution)
@@ -201,9 +196,9 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
         if not todo:  # resumed: nothing left to fit here
             if "truth" not in rec:  # folders written before the truth row
                 rec["truth"] = truth_metrics(dict(np.load(item / "truth.npz")), rec["garment"], body)
-                _atomic_json(done, rec)
+                atomic_json(done, rec, indent=2)
             if _backfill_centred_cd(item, rec):  # ... or before the centred CD
-                _atomic_json(done, rec)
+                atomic_json(done, rec, indent=2)
             results.append(rec)
             continue
         seq = load_sequence(data_dir / seq_id)
@@ -216,9 +211,9 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
                           camera, yaw=math.radians(yaw))
         save_frame(fr, item)
         truth = dict(np.load(item / "truth.npz"))
-        _atomic_json(item / "init_perturbed.json", perturbed_init(truth, seed + k))
-        _atomic_json(item / "init_truth.json", {"betas": truth["betas"][0].tolist(), "pose": truth["pose"][0].tolist(),
-                                                "transl": truth["transl"][0].tolist()})
+        atomic_json(item / "init_perturbed.json", perturbed_init(truth, seed + k), indent=2)
+        atomic_json(item / "init_truth.json", {"betas": truth["betas"][0].tolist(), "pose": truth["pose"][0].tolist(),
+                                               "transl": truth["transl"][0].tolist()}, indent=2)
         rec = rec or {"item": item.name, "sequence": seq_id, "frame": frame, "garment": garment}
         rec["yaw_deg"] = yaw
         rec["truth"] = truth_metrics(truth, garment, body)
@@ -245,19 +240,21 @@ def run_eval(n: int, out: str, data: str, iters: int | None, seed: int, resoluti
             v0 = body(torch.tensor([init["betas"]]), torch.tensor([init["pose"]]), torch.tensor([init["transl"]])).vertices[0]
         rec["init_mve_mm"] = mean_vertex_error(v0, truth["body_vertices"])
         rec["init_mve_centred_mm"] = mean_vertex_error(v0, truth["body_vertices"], centred=True)
-        _atomic_json(done, rec)
+        atomic_json(done, rec, indent=2)
         results.append(rec)
     summary = summarise(results)
-    _atomic_json(out_dir / "results.json", {"items": results, "summary": summary})
+    atomic_json(out_dir / "results.json", {"items": results, "summary": summary}, indent=2)
     (out_dir / "table.md").write_text(table_markdown(summary, len(results)))
     return summary
 
 
 def summarise(results: list[dict]) -> dict:
     """Mean of each metric per variant and garment class."""
+    from dig_models.garment_space import GARMENT_CLASSES
+
     out: dict = {}
     for variant in VARIANTS + ("truth",):
-        for garment in ("upper", "lower"):
+        for garment in GARMENT_CLASSES:
             rows = [r[variant] for r in results if r["garment"] == garment and variant in r]
             if not rows:
                 continue

@@ -17,18 +17,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dig_models.files import write_mesh
 from fitting.fit import FitResult
 
 CLASS_COLOURS = np.array([[230, 180, 140], [60, 120, 220], [220, 80, 60]], dtype=np.float32)  # body, upper, lower (RGB)
 
 
-def write_obj(path: Path, vertices: torch.Tensor, faces: torch.Tensor) -> None:
-    v = vertices.detach().cpu().numpy().astype(np.float64)
-    f = faces.detach().cpu().numpy().astype(np.int64) + 1
-    with open(path, "w") as fh:
-        fh.write("# DIG fit output: camera frame (OpenCV axes), metres\n")
-        np.savetxt(fh, v, fmt="v %.6f %.6f %.6f")
-        np.savetxt(fh, f, fmt="f %d %d %d")
+OBJ_HEADER = "DIG fit output: camera frame (OpenCV axes), metres"
 
 
 def _write_png(path: Path, rgb: np.ndarray) -> None:
@@ -110,12 +105,12 @@ def write_outputs(out_dir: str | Path, result: FitResult, body_model_name: str, 
     tmp = out_dir.parent / f".{out_dir.name}.partial-{uuid.uuid4().hex[:8]}"
     tmp.mkdir(parents=True)
     try:
-        write_obj(tmp / "body.obj", result.body_vertices, body_faces)
+        write_mesh(tmp / "body.obj", result.body_vertices, body_faces, OBJ_HEADER)
         garments = {}
         for name, g in result.garments.items():
             if name in result.garment_vertices:
-                write_obj(tmp / f"{name}.obj", result.garment_vertices[name], g.faces)
-                write_obj(tmp / f"{name}_canonical.obj", g.vertices, g.faces)
+                write_mesh(tmp / f"{name}.obj", result.garment_vertices[name], g.faces, OBJ_HEADER)
+                write_mesh(tmp / f"{name}_canonical.obj", g.vertices, g.faces, OBJ_HEADER)
             garments[name] = {"z": g.z.detach().tolist(), "extractions": g.extractions,
                               "skinning_points_evaluated": g.evaluated_points,
                               "vertices": int(g.vertices.shape[0]) if g.vertices is not None else 0}
@@ -147,6 +142,7 @@ def write_outputs(out_dir: str | Path, result: FitResult, body_model_name: str, 
         _write_png(tmp / "masks.png", masks_image(result))
         _write_png(tmp / "loss.png", loss_image(result.history))
         out_dir.mkdir(parents=True, exist_ok=True)
+        # the folder's commit, not a file write (so not dig_models.files): each file is complete in tmp
         for f in sorted(tmp.iterdir()):
             os.replace(f, out_dir / f.name)
     finally:

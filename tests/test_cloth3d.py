@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from data import cloth3d
-from data.cloth3d import R_ZUP, read_obj, read_pc16, read_sample, rest_pose, rot_z, write_obj, write_pc16
+from data.cloth3d import R_ZUP, read_obj, read_pc16, read_sample, rest_pose, rot_z, write_pc16
+from dig_models.files import write_mesh
 
 SMPL_PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21]
 JOINT_POS = np.array([
@@ -80,7 +81,7 @@ def write_fixture(d, body, template, faces, betas, poses, transl, zrot):
     rb, rm = rest.vertices[0].numpy(), rest.vertices[1].numpy()
     vr = cKDTree(rm).query(x_rest0)[1]
     x_rest = x_rest0 + (rb[vr] - rm[vr])
-    write_obj(d / "Tshirt.obj", (rot_z(zrot) @ R_ZUP @ x_rest.T).T, faces)
+    write_mesh(d / "Tshirt.obj", (rot_z(zrot) @ R_ZUP @ x_rest.T).T, faces)
     # frames: the garment skinned with the body (shape β)
     frames = _lbs(torch.as_tensor(template + (tb[vb] - t0[vb])), w, posed.transforms).numpy()
     trans_c3d = transl @ R_ZUP.T

@@ -128,13 +128,13 @@ def test_save_samples_atomic(tmp_path):
 
 
 def _dataset(root, anny, classes=("upper", "upper")):
-    from data.cloth3d import write_obj
+    from dig_models.files import write_mesh
 
     gv, gf = _torso_band(anny, 0.003)
     for i, cls in enumerate(classes):
         d = root / f"seq_{i:02d}"
         d.mkdir(parents=True)
-        write_obj(d / "template.obj", gv, gf)
+        write_mesh(d / "template.obj", gv, gf)
         (d / "garment.json").write_text(f'{{"class": "{cls}"}}')
         (d / "DONE").write_text("")
     (root / "seq_99_unfinished").mkdir()  # no DONE: left alone

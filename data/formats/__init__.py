@@ -1,7 +1,7 @@
 """On-disk formats of the DIG datasets, one module per format (see data/README.md).
 
 ``FORMATS`` maps a format name to its ``(load, save)`` pair so tools can read any of them
-by name; every ``save_*`` writes atomically (temp name, then ``os.replace``).
+by name; every ``save_*`` writes atomically (:mod:`dig_models.files`).
 """
 from __future__ import annotations
 

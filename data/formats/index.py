@@ -8,8 +8,9 @@ TEST EASY is not stored: it is the last 10 % of the frames of each train sequenc
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
+
+from dig_models.files import atomic_json
 
 FORMAT = "dig-drape-v1"
 SPLITS = ("train", "test_hard")
@@ -28,9 +29,7 @@ def save_index(path: str | Path, sequences: list[dict], config: dict | None = No
         missing = {"id", "class", "family", "split", "num_frames"} - set(s)
         if missing:
             raise ValueError(f"{path}: sequence entry {s} lacks {sorted(missing)}")
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps({"format": FORMAT, "sequences": sequences, "config": config or {}}, indent=1))
-    os.replace(tmp, path)
+    atomic_json(path, {"format": FORMAT, "sequences": sequences, "config": config or {}}, indent=1)
 
 
 def load_index(path: str | Path) -> list[dict]:

@@ -1,22 +1,14 @@
-"""Triangle meshes as OBJ text (``v x y z`` and 1-based ``f a b c`` lines only)."""
+"""Triangle meshes as OBJ text (``v x y z`` and 1-based ``f a b c`` lines only).
+
+``save_obj`` is :func:`dig_models.files.write_mesh`, the project's one OBJ writer.
+"""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
-
-def save_obj(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> None:
-    """Write (N, 3) vertices and (F, 3) int faces to an OBJ, atomically."""
-    path = Path(path)
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as fh:
-        fh.write("".join(f"v {x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in v))
-        fh.write("".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in f))
-    os.replace(tmp, path)
+from dig_models.files import write_mesh as save_obj  # noqa: F401 (the FORMATS writer)
 
 
 def load_obj(path: str | Path) -> tuple[np.ndarray, np.ndarray]:

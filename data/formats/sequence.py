@@ -9,13 +9,13 @@ incomplete.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from data.formats.mesh import load_obj, save_obj
+from data.formats.mesh import load_obj
+from dig_models.files import atomic_json, atomic_npz, write_mesh
 
 FRAME_KEYS = ("garment_vertices", "betas", "pose", "transl", "frame_index")
 
@@ -35,12 +35,6 @@ class SequenceData:
         return int(self.frames["garment_vertices"].shape[0])
 
 
-def _write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
-
-
 def save_sequence(folder: str | Path, seq: SequenceData) -> None:
     """Write every file of a sequence into ``folder`` (created), ``DONE`` last."""
     folder = Path(folder)
@@ -50,14 +44,12 @@ def save_sequence(folder: str | Path, seq: SequenceData) -> None:
     gv = np.asarray(fr["garment_vertices"], dtype=np.float32)
     if gv.ndim != 3 or gv.shape[1:] != (n, 3):
         raise ValueError(f"{folder}: garment_vertices must be (T, {n}, 3), got {gv.shape}")
-    save_obj(folder / "template.obj", seq.template_vertices, seq.template_faces)
-    _write_json(folder / "garment.json", seq.garment)
-    tmp = folder / "frames.tmp.npz"
-    np.savez(tmp, garment_vertices=gv, betas=np.asarray(fr["betas"], np.float32),
-             pose=np.asarray(fr["pose"], np.float32), transl=np.asarray(fr["transl"], np.float32),
-             frame_index=np.asarray(fr["frame_index"], np.int64))
-    os.replace(tmp, folder / "frames.npz")
-    _write_json(folder / "meta.json", seq.meta)
+    write_mesh(folder / "template.obj", seq.template_vertices, seq.template_faces)
+    atomic_json(folder / "garment.json", seq.garment, indent=1)
+    atomic_npz(folder / "frames.npz", garment_vertices=gv, betas=np.asarray(fr["betas"], np.float32),
+               pose=np.asarray(fr["pose"], np.float32), transl=np.asarray(fr["transl"], np.float32),
+               frame_index=np.asarray(fr["frame_index"], np.int64))
+    atomic_json(folder / "meta.json", seq.meta, indent=1)
     (folder / "DONE").write_text("ok\n")
 
 
