@@ -1,4 +1,5 @@
-"""Evaluation metrics of the paper (Section 4), each defined once, here.
+"""Evaluation metrics of the paper (Section 4), each defined once: here, IR with the mesh queries
+(:func:`dig_models.geometry.mesh_queries.interpenetration_ratio`, imported here).
 
 | metric | function | unit |
 |---|---|---|
@@ -18,7 +19,7 @@ import torch
 import trimesh
 from scipy.spatial import cKDTree
 
-from dig_models.geometry.mesh_queries import MeshQuery, interpenetration_ratio as _interpenetration_ratio
+from dig_models.geometry.mesh_queries import interpenetration_ratio  # noqa: F401 (IR: defined with its body queries)
 
 DEFAULT_SAMPLES = 30_000
 
@@ -76,9 +77,3 @@ def mean_vertex_error(pred_body_vertices, gt_body_vertices, centred: bool = Fals
         a, b = _np(pred_body_vertices).astype(np.float64), _np(gt_body_vertices).astype(np.float64)
         return euclidean_distance(a - a.mean(0), b - b.mean(0))
     return euclidean_distance(pred_body_vertices, gt_body_vertices)
-
-
-def interpenetration_ratio(garment_vertices, garment_faces, body_vertices, body_faces) -> float:
-    """IR (%): area of garment faces whose centroid is inside the body ÷ all garment area."""
-    body = MeshQuery(_np(body_vertices), _np(body_faces))
-    return _interpenetration_ratio(_np(garment_vertices), _np(garment_faces), body)

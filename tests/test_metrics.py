@@ -52,3 +52,23 @@ def test_interpenetration_ratio_known_area():
     far = sheet.copy()
     far.apply_translation((3.0, 0, 0))
     assert interpenetration_ratio(far.vertices, far.faces, body.vertices, body.faces) == 0.0
+
+
+def test_interpenetration_ratio_is_one_function_of_a_body_query_or_body_mesh():
+    import torch
+
+    from dig_models import metrics
+    from dig_models.geometry import mesh_queries
+    from dig_models.geometry.mesh_queries import MeshQuery
+
+    assert metrics.interpenetration_ratio is mesh_queries.interpenetration_ratio
+    bv, bf = sphere(0.5, 3)
+    gv, gf = sphere(0.52, 2)
+    gv = gv * [1.0, 0.8, 1.2]  # partly inside
+    ir = interpenetration_ratio(gv, gf, bv, bf)
+    assert 0 < ir < 100
+    assert interpenetration_ratio(gv, gf, MeshQuery(bv, bf)) == ir
+    assert interpenetration_ratio(torch.tensor(gv, requires_grad=True), torch.tensor(gf), torch.tensor(bv),
+                                  torch.tensor(bf)) == ir
+    with pytest.raises(TypeError):
+        interpenetration_ratio(gv, gf, bv)

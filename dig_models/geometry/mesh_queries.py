@@ -249,18 +249,24 @@ def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
 
 
-def interpenetration_ratio(vertices: np.ndarray, faces: np.ndarray, body: MeshQuery, sign: str = "winding") -> float:
+def interpenetration_ratio(vertices, faces, body, body_faces=None, sign: str = "winding") -> float:
     """IR (paper Sec. 4): area of the garment faces inside the body ÷ all garment area, in %.
 
-    A face counts as inside when its centroid has a negative body SDF.
+    A face counts as inside when its centroid has a negative body SDF. The project's one IR
+    (:mod:`dig_models.metrics` lists it with the other metrics).
 
     Args:
-        vertices: (V, 3) garment vertices, in the body's frame and units.
+        vertices: (V, 3) garment vertices (numpy or torch), in the body's frame and units.
         faces: (F, 3) garment triangles.
-        body: a :class:`MeshQuery` of the (watertight) body.
+        body: a :class:`MeshQuery` of the (watertight) body, or its (V_B, 3) vertices.
+        body_faces: (F_B, 3) body triangles, when ``body`` is vertices.
     """
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
+    if isinstance(body, MeshQuery) != (body_faces is None):
+        raise TypeError("interpenetration_ratio: pass a MeshQuery of the body, or its vertices and body_faces")
+    if body_faces is not None:
+        body = MeshQuery(body, body_faces)
+    v = np.asarray(vertices.detach().cpu().numpy() if hasattr(vertices, "detach") else vertices, dtype=np.float64)
+    f = np.asarray(faces.detach().cpu().numpy() if hasattr(faces, "detach") else faces, dtype=np.int64)
     area = face_areas(v, f)
     total = area.sum()
     if total <= 0:
