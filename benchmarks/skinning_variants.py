@@ -68,12 +68,12 @@ def main() -> None:
         faces = np.asarray(sd.template_faces)
         with torch.no_grad():
             L, C = sk.prepare(body, x), closest_vertex_inputs(body, x)
-        mix = lambda w, b, blend: DrapeInputs(L.points, w.skin_weights, b.top_index, b.top_weight, blend)  # noqa: E731
+        mix = lambda w, b, pm: DrapeInputs(L.points, w.skin_weights, b.top_index, b.top_weight, pm)  # noqa: E731
         variants = {
             "ours (learned W, dx_beta, dx_theta)": (L, pd),
             "ours without dx_theta": (mix(L, L, None), None),
-            "learned W, closest dx_beta, + dx_theta": (mix(L, C, L.blend), pd),
-            "closest W and dx_beta, + dx_theta": (mix(C, C, L.blend), pd),
+            "learned W, closest dx_beta, + dx_theta": (mix(L, C, L.pose_matrices), pd),
+            "closest W and dx_beta, + dx_theta": (mix(C, C, L.pose_matrices), pd),
             "baseline (closest vertex, no dx_theta)": (C, None),
         }
         for b in range(len(fr["betas"])):

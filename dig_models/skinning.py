@@ -182,14 +182,20 @@ class DrapeInputs:
         points: (1, N, 3) canonical points x.
         skin_weights: (N, J) 𝒲(x).
         top_index: (N, k) body vertices of the largest w(x) entries; top_weight: (N, k).
-        blend: (1, N, 3, E) M(x), or None without Δx_θ.
+        pose_matrices: (1, N, 3, E) M(x) of the pose displacement Δx_θ(x) = M(x) e(θ), or None
+            without Δx_θ.
     """
 
     points: torch.Tensor
     skin_weights: torch.Tensor
     top_index: torch.Tensor
     top_weight: torch.Tensor
-    blend: torch.Tensor | None = None
+    pose_matrices: torch.Tensor | None = None
+
+    @property
+    def blend(self) -> torch.Tensor | None:
+        """The former name of :attr:`pose_matrices`, read-only."""
+        return self.pose_matrices
 
 
 # points per chunk of the weight field: bounds the (chunk, N_B) softmax in memory
@@ -221,8 +227,8 @@ class GarmentSkinning(nn.Module):
                 v, idx = w.topk(min(top_k, w.shape[-1]), dim=-1)
                 ti.append(idx)
                 tw.append(v / v.sum(-1, keepdim=True))
-            blend = self.pose_displacement.blend_matrices(x[None]) if self.pose_displacement is not None else None
-        return DrapeInputs(x[None], torch.cat(sw), torch.cat(ti), torch.cat(tw), blend)
+            pm = self.pose_displacement.blend_matrices(x[None]) if self.pose_displacement is not None else None
+        return DrapeInputs(x[None], torch.cat(sw), torch.cat(ti), torch.cat(tw), pm)
 
     def forward(self, body: BodyModel, inputs: DrapeInputs, betas: torch.Tensor, pose: torch.Tensor,
                 body_out: BodyOutput | None = None, points: torch.Tensor | None = None) -> torch.Tensor:
@@ -244,7 +250,7 @@ def drape(body: BodyModel, inputs: DrapeInputs, betas: torch.Tensor, pose: torch
             translation included, are used).
         points: (1 or B, N, 3) points to use instead of ``inputs.points`` — e.g. the
             differentiable-surface vertices, equal in value, carrying ∂x/∂z.
-        pose_displacement: Δx_θ's module when ``inputs.blend`` is set.
+        pose_displacement: Δx_θ's module when ``inputs.pose_matrices`` is set.
 
     Returns:
         (B, N, 3) posed points.
@@ -254,9 +260,9 @@ def drape(body: BodyModel, inputs: DrapeInputs, betas: torch.Tensor, pose: torch
     x = inputs.points if points is None else points
     bs = body.shape_displacement(betas)                                  # (B, N_B, 3)
     x = x + (bs[:, inputs.top_index] * inputs.top_weight[None, ..., None]).sum(2)  # + Δx_β = w(x) B_s(β)
-    if inputs.blend is not None and pose_displacement is not None:
+    if inputs.pose_matrices is not None and pose_displacement is not None:
         e = pose_displacement.embed(pose)
-        x = x + torch.einsum("bnke,be->bnk", inputs.blend.expand(e.shape[0], -1, -1, -1), e)  # + Δx_θ
+        x = x + torch.einsum("bnke,be->bnk", inputs.pose_matrices.expand(e.shape[0], -1, -1, -1), e)  # + Δx_θ
     return linear_blend_skinning(x, inputs.skin_weights, body_out.transforms)
 
 

@@ -33,7 +33,7 @@ def test_drape_with_body_weights_equals_body_lbs(anny_body):
     idx = torch.tensor([0, 500, 4000, 9000, 13000])
     mean = body(torch.zeros(1, 6)).canonical_vertices[0, idx]
     inputs = DrapeInputs(points=mean[None], skin_weights=body.skinning_weights[idx], top_index=idx[:, None],
-                         top_weight=torch.ones(len(idx), 1), blend=sk.pose_displacement.blend_matrices(mean[None]))
+                         top_weight=torch.ones(len(idx), 1), pose_matrices=sk.pose_displacement.blend_matrices(mean[None]))
     g = torch.Generator().manual_seed(3)
     betas, pose = torch.randn(2, 6, generator=g), 0.3 * torch.randn(2, 31, 3, generator=g)
     out = body(betas, pose, torch.tensor([[0.0, 0.1, 2.0], [0.3, 0.0, 1.5]]))
@@ -149,3 +149,10 @@ def test_ensemble_drapes_with_the_mean_displacement_and_round_trips(anny_body, t
     with pytest.raises(ValueError, match="at least 2"):
         build_ensemble("upper", [tmp_path / "a.safetensors"], tmp_path / "f.safetensors")
     assert not (tmp_path / "f.safetensors").exists()
+
+
+def test_drape_inputs_blend_is_the_former_name_of_pose_matrices():
+    m = torch.zeros(1, 2, 3, 4)
+    d = DrapeInputs(torch.zeros(1, 2, 3), torch.zeros(2, 5), torch.zeros(2, 1, dtype=torch.long), torch.ones(2, 1), m)
+    assert d.pose_matrices is m and d.blend is m
+    assert DrapeInputs(d.points, d.skin_weights, d.top_index, d.top_weight).blend is None
