@@ -342,13 +342,12 @@ def _run_training(poses_dir, body_spec, out, cfg, hidden, resume, progress, comm
 # ---------------------------------------------------------------------- CLI
 def _cmd(args) -> int:
     from data.poses import default_poses_dir
-    from dig_models.pose_prior import WEIGHTS_DIR
 
     poses = Path(args.poses) if args.poses else default_poses_dir()
     if args.out:
         out = Path(args.out)
     else:
-        out = WEIGHTS_DIR / ("cmu_mb.safetensors" if args.body.startswith("anny") else "smpl.safetensors")
+        out = Path("runs/pose_prior") / ("cmu_mb.safetensors" if args.body.startswith("anny") else "smpl.safetensors")
     if args.epochs is not None and args.epochs < 1:
         raise ValueError(f"--epochs must be >= 1, got {args.epochs}")
     if args.limb_mix is not None and not 0.0 <= args.limb_mix <= 1.0:  # NaN fails too
@@ -372,7 +371,9 @@ def register_train(tsub) -> None:
     p = tsub.add_parser("pose-prior", help="train the VPoser-style pose prior on CMU BVH (Anny) or AMASS (SMPL)")
     p.add_argument("--poses", help="BVH or AMASS npz directory (default: $DIG_POSES_DIR or the shipped data/poses/cmu)")
     p.add_argument("--body", default="anny", help="body model: 'anny' for BVH, 'smpl:PATH' for AMASS (default: anny)")
-    p.add_argument("--out", help="weights .safetensors (default: dig_models/weights/pose_prior/cmu_mb.safetensors)")
+    p.add_argument("--out", help="weights .safetensors (default: runs/pose_prior/cmu_mb.safetensors, smpl.safetensors "
+                                 "for SMPL; the shipped prior is replaced only when this names "
+                                 "dig_models/weights/pose_prior/cmu_mb.safetensors)")
     p.add_argument("--epochs", type=int, default=None, help=f"epochs (default: {PosePriorTrainConfig.epochs})")
     p.add_argument("--seed", type=int, default=None, help="RNG seed (default: 0)")
     p.add_argument("--hidden", type=int, default=256, help="MLP width (default: 256)")

@@ -282,7 +282,9 @@ def register_train(tsub) -> None:
     p.add_argument("--garment", required=True, choices=("upper", "lower"))
     p.add_argument("--data", default=str(DEFAULT_DATA), help=f"preprocessed dataset (default {DEFAULT_DATA})")
     p.add_argument("--variant", default="full", choices=tuple(VARIANTS), help="reconstruction-table row (default full)")
-    p.add_argument("--out", default=None, help="weights file (default: shipped path for full, run folder otherwise)")
+    p.add_argument("--out", default=None,
+                   help="weights file (default RUN_DIR/CLASS_sdf.safetensors; the shipped weights are replaced "
+                        "only when this names dig_models/weights/garments/CLASS_sdf.safetensors)")
     p.add_argument("--run-dir", default=None, help="checkpoints and logs (default runs/sdf_CLASS_VARIANT)")
     p.add_argument("--width", type=int, default=SdfTrainConfig.width)
     p.add_argument("--steps", type=int, default=SdfTrainConfig.steps)
@@ -303,7 +305,6 @@ def register_train(tsub) -> None:
 
 def run_train_sdf(args) -> int:
     import torch
-    from dig_models.garment_model import SHIPPED_DIR
 
     torch.set_num_threads(max(1, args.threads))
     cfg = SdfTrainConfig(garment_class=args.garment, variant=args.variant, width=args.width, steps=args.steps,
@@ -311,8 +312,7 @@ def run_train_sdf(args) -> int:
                          clamp=args.clamp or None,
                          max_garments=args.max_garments)
     run_dir = Path(args.run_dir or f"runs/sdf_{args.garment}_{args.variant}")
-    out = Path(args.out) if args.out else (SHIPPED_DIR / f"{args.garment}_sdf.safetensors" if args.variant == "full"
-                                           else run_dir / f"{args.garment}_sdf.safetensors")
+    out = Path(args.out) if args.out else run_dir / f"{args.garment}_sdf.safetensors"
     cmd = " ".join(["dig", "train", "sdf", "--garment", args.garment, "--variant", args.variant, "--width",
                     str(args.width), "--steps", str(args.steps), "--batch-garments", str(args.batch_garments), "--latent-lr",
                     str(args.latent_lr), "--seed", str(args.seed), "--clamp", str(args.clamp or 0),

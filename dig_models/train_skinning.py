@@ -498,7 +498,9 @@ def register_train(tsub) -> None:
         p = tsub.add_parser(name, help=helptext)
         p.add_argument("--garment", required=True, choices=("upper", "lower"))
         p.add_argument("--data", default=str(DEFAULT_DATA), help=f"preprocessed dataset (default {DEFAULT_DATA})")
-        p.add_argument("--out", default=None, help="weights file (default: see below)")
+        p.add_argument("--out", default=None,
+                       help="weights file (default RUN_DIR/CLASS_skinning.safetensors; the shipped weights are "
+                            "replaced only when this names dig_models/weights/garments/CLASS_skinning.safetensors)")
         p.add_argument("--run-dir", default=None, help=f"checkpoints and logs (default runs/{run_dir}_CLASS)")
         p.add_argument("--steps", type=int, default=2000)
         p.add_argument("--seed", type=int, default=0)
@@ -615,12 +617,11 @@ def run_train_blend(args) -> int:
 def run_train_deform(args) -> int:
     import torch
     from dig_models.body import load_body_model
-    from dig_models.garment_model import SHIPPED_DIR
 
     torch.set_num_threads(max(1, args.threads))
     ablation = args.lambda_order != DeformTrainConfig.lambda_order or args.lambda_interp != DeformTrainConfig.lambda_interp
     run_dir = Path(args.run_dir or f"runs/deform_{args.garment}" + ("_ablation" if ablation else ""))
-    out = Path(args.out) if args.out else (run_dir if ablation else SHIPPED_DIR) / f"{args.garment}_skinning.safetensors"
+    out = Path(args.out) if args.out else run_dir / f"{args.garment}_skinning.safetensors"
     blend = Path(args.blend or f"runs/blend_{args.garment}/{args.garment}_skinning.safetensors")
     if args.pose_freqs < 0:
         raise ValueError(f"--pose-freqs must be ≥ 0, got {args.pose_freqs}")
