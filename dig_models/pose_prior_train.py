@@ -12,23 +12,17 @@ head poses that people take.
 
 Loss per batch (VPoser's terms): rotation-matrix MSE + geodesic angle + joint-position
 error of the decoded pose through the body's kinematics + KL(q(z|θ) ‖ N(0, I)).
-Checkpoints (model, optimiser, RNG, epoch) are written atomically every few epochs;
-``--resume`` continues from one.
+The epochs run in :class:`dig_models.training.TrainLoop`: checkpoints (model, optimiser, RNG,
+epoch) are written atomically every few epochs; ``--resume`` continues from one.
 """
 from __future__ import annotations
 
 import json
-import logging
 import math
-import os
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from dig_models.lazy import no_grad
-
-
-logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -214,13 +208,6 @@ def evaluate(prior, held_poses: torch.Tensor, seed: int = 0, num_random: int = 1
 
 
 # ---------------------------------------------------------------------- training
-def _atomic_save(obj, path: Path) -> None:
-    import torch
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 def train_pose_prior(train_poses: torch.Tensor, prior, kin, cfg: PosePriorTrainConfig,
                      checkpoint: Path | None = None, resume: bool = False, progress: bool = True,
                      stop_after: int | None = None, groups: list[list[int]] | None = None) -> dict:
@@ -228,7 +215,8 @@ def train_pose_prior(train_poses: torch.Tensor, prior, kin, cfg: PosePriorTrainC
 
     Args:
         kin: (canonical_joints (J, 3), canonical_rot (J, 3, 3), parents) of the body.
-        checkpoint: checkpoint path, written every ``cfg.checkpoint_every`` epochs.
+        checkpoint: checkpoint path, written every ``cfg.checkpoint_every`` epochs and when the
+            call ends (:class:`dig_models.training.TrainLoop`).
         resume: continue from ``checkpoint`` if it exists (same settings required).
         stop_after: stop after this many epochs in this call (as an interruption would).
         groups: the limbs ``cfg.limb_mix`` exchanges (:func:`limb_groups`); default: those of
@@ -238,40 +226,32 @@ def train_pose_prior(train_poses: torch.Tensor, prior, kin, cfg: PosePriorTrainC
         {'epochs', 'seconds', 'final_loss'}.
     """
     import torch
-    from tqdm import tqdm
 
     from dig_models.body.lbs import pose_to_rotmat
+    from dig_models.training import TrainLoop, seed_everything
 
-    torch.manual_seed(cfg.seed)
+    seed_everything(cfg.seed)
     rot_all = pose_to_rotmat(train_poses.float())
     opt = torch.optim.AdamW(prior.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs, eta_min=0.05 * cfg.lr)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    start, seconds = 0, 0.0
-    if resume and checkpoint is not None and checkpoint.is_file():
-        try:
-            ck = torch.load(checkpoint, weights_only=False)
-        except Exception as e:  # a truncated or foreign file
-            raise ValueError(f"{checkpoint}: not a readable pose-prior checkpoint ({e})") from None
-        if ck.get("train_config") != asdict(cfg) or ck.get("prior_config") != asdict(prior.config):
-            raise ValueError(f"{checkpoint}: checkpoint was made with other settings; delete it or train without --resume")
-        prior.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
-        gen.set_state(ck["generator"])
-        torch.set_rng_state(ck["torch_rng"])
-        start, seconds = ck["epoch"], ck["seconds"]
-        logger.info("resumed from %s at epoch %d", checkpoint, start)
+    settings = {"train_config": asdict(cfg), "prior_config": asdict(prior.config)}
+
+    def check(ck: dict, path: Path) -> None:
+        if any(ck.get(k) != v for k, v in settings.items()):
+            raise ValueError(f"{path}: checkpoint was made with other settings; delete it or train without --resume")
+        if "epoch" in ck:  # the key names of checkpoints written before the shared loop
+            ck["step"], ck["elapsed"] = ck.pop("epoch"), ck.pop("seconds")
+
+    loop = TrainLoop(cfg.epochs, opt, sched, state={"model": prior}, extra=settings, on_load=check,
+                     checkpoint=checkpoint, seed=cfg.seed, resume=resume, checkpoint_every=cfg.checkpoint_every,
+                     stop_after=stop_after, progress=progress, desc="pose prior", unit="epoch",
+                     postfix=lambda t: {"loss": f"{t['loss']:.4f}"})
     if cfg.limb_mix > 0 and groups is None:
         groups = limb_groups(prior.config.joint_names, kin[2])
     n = len(rot_all)
-    last = float("nan")
-    bar = tqdm(range(start, cfg.epochs), desc="pose prior", unit="epoch", disable=not progress,
-               initial=start, total=cfg.epochs)
-    for epoch in bar:
-        if stop_after is not None and epoch - start >= stop_after:
-            break
-        t0 = time.perf_counter()
+
+    def epoch(loop: TrainLoop) -> dict:
+        gen = loop.generator
         prior.train()
         perm = torch.randperm(n, generator=gen)
         total = 0.0
@@ -279,24 +259,14 @@ def train_pose_prior(train_poses: torch.Tensor, prior, kin, cfg: PosePriorTrainC
             idx = perm[i:i + cfg.batch_size]
             batch = rot_all[idx] if cfg.limb_mix <= 0 else mix_limbs(rot_all[idx], groups, cfg.limb_mix, gen)
             loss = vae_losses(prior, batch, kin, cfg, gen)
-            opt.zero_grad(set_to_none=True)
             if not torch.isfinite(loss["total"]):
-                raise RuntimeError(f"pose prior training diverged at epoch {epoch} (loss {float(loss['total'])})")
-            loss["total"].backward()
-            torch.nn.utils.clip_grad_norm_(prior.parameters(), 5.0)
-            opt.step()
+                raise RuntimeError(f"pose prior training diverged at epoch {loop.step} (loss {float(loss['total'])})")
+            loop.optimise(loss["total"], clip_grad_norm=5.0)
             total += float(loss["total"].detach()) * len(idx)
-        sched.step()
-        last = total / n
-        seconds += time.perf_counter() - t0
-        bar.set_postfix(loss=f"{last:.4f}")
-        if checkpoint is not None and ((epoch + 1) % cfg.checkpoint_every == 0 or epoch + 1 == cfg.epochs):
-            _atomic_save({"model": prior.state_dict(), "optimizer": opt.state_dict(),
-                          "scheduler": sched.state_dict(), "generator": gen.get_state(),
-                          "torch_rng": torch.get_rng_state(), "epoch": epoch + 1, "seconds": seconds,
-                          "train_config": asdict(cfg), "prior_config": asdict(prior.config)}, checkpoint)
-    bar.close()
-    return {"epochs": cfg.epochs, "seconds": round(seconds, 1), "final_loss": last}
+        return {"loss": total / n}
+
+    loop.run(epoch)
+    return {"epochs": cfg.epochs, "seconds": round(loop.elapsed, 1), "final_loss": loop.terms.get("loss", float("nan"))}
 
 
 def run_training(poses_dir: Path, body_spec: str, out: Path, cfg: PosePriorTrainConfig,

@@ -23,18 +23,16 @@ Adam, lr 5e-4 for the network (the paper's); the latents use 1e-2 by default: wi
 hundred steps a shared 2-core CPU affords, codes at 1e-3 barely leave their N(0, 0.01²) start
 and every garment of a class decodes to the same average shape (measured: shorts decoded with
 trouser legs after 300 steps). Both decay by half at 60 % and 85 % of the run.
-Checkpoints (network, latents, optimiser, RNG, step) are written atomically every
-``checkpoint_seconds`` into the run folder; ``--resume`` continues from one.
+The steps run in :class:`dig_models.training.TrainLoop`: checkpoints (network, latents, optimiser,
+RNG, step) are written atomically every ``checkpoint_seconds`` into the run folder; ``--resume``
+continues from one.
 
 This module also holds the dataset helpers that the other trainers share
-(:func:`train_sequences`, :func:`atomic_torch_save`).
+(:func:`train_sequences`).
 """
 from __future__ import annotations
 
 import json
-import os
-import sys
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -134,26 +132,14 @@ def train_sequences(data_dir: str | Path, garment_class: str, split: str = "trai
     return out
 
 
-def atomic_torch_save(obj, path: Path) -> None:
-    """torch.save to a temp name, then rename (an interrupted write leaves the old file)."""
-    import torch
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: Path, expect_ids: list[str]) -> dict:
-    """A trainer checkpoint, checked to be of the same garments."""
-    import torch
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # torch raises several types for truncated files
-        raise ValueError(f"{path}: unreadable checkpoint ({type(e).__name__}: {e}); delete it to start over") from None
-    if ck.get("garment_ids") != expect_ids:
-        raise ValueError(f"{path}: checkpoint was made on other garments ({len(ck.get('garment_ids', []))} vs "
-                         f"{len(expect_ids)} now); delete the run folder or pass the same --data")
-    return ck
+def garment_check(expect_ids: list[str]):
+    """A :class:`dig_models.training.TrainLoop` ``on_load`` check: the checkpoint was made on
+    the garments ``expect_ids``."""
+    def check(ck: dict, path: Path) -> None:
+        if ck.get("garment_ids") != expect_ids:
+            raise ValueError(f"{path}: checkpoint was made on other garments ({len(ck.get('garment_ids', []))} vs "
+                             f"{len(expect_ids)} now); delete the run folder or pass the same --data")
+    return check
 
 
 # ---------------------------------------------------------------------- data
@@ -201,10 +187,10 @@ def train_sdf(cfg: SdfTrainConfig, data_dir: str | Path, run_dir: str | Path, ou
         summary dict: garments, steps, seconds, final loss terms, out path.
     """
     import torch
-    from tqdm import tqdm
 
     from dig_models.garment_model import save_sdf
     from dig_models.sdf import GarmentSDF, GarmentSDFConfig, sdf_loss
+    from dig_models.training import TrainLoop, seed_everything
 
     filename, lambda_grad = VARIANTS[cfg.variant]
     seqs = train_sequences(data_dir, cfg.garment_class, need=(filename,))
@@ -213,63 +199,33 @@ def train_sdf(cfg: SdfTrainConfig, data_dir: str | Path, run_dir: str | Path, ou
     ids = [s["id"] for s in seqs]
     samples = load_sdf_samples(seqs, filename)
     run_dir, out = Path(run_dir), Path(out)
-    ck_path = run_dir / "checkpoint.pt"
 
-    torch.manual_seed(cfg.seed)
+    seed_everything(cfg.seed)
     model = GarmentSDF(GarmentSDFConfig(latent_dim=cfg.latent_dim, width=cfg.width, num_layers=cfg.num_layers))
     latents = torch.nn.Parameter(0.01 * torch.randn(len(ids), cfg.latent_dim))
     opt = torch.optim.Adam([{"params": model.parameters(), "lr": cfg.lr}, {"params": [latents], "lr": cfg.latent_lr}])
     milestones = [int(0.6 * cfg.steps), int(0.85 * cfg.steps)]
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones, 0.5)
-    rng = np.random.default_rng(cfg.seed)
-    step, elapsed, history = 0, 0.0, []
-    if resume and ck_path.is_file():
-        ck = load_checkpoint(ck_path, ids)
-        model.load_state_dict(ck["model"])
-        with torch.no_grad():
-            latents.copy_(ck["latents"])
-        opt.load_state_dict(ck["optimizer"]); sched.load_state_dict(ck["scheduler"])
-        rng.bit_generator.state = ck["rng"]
-        torch.set_rng_state(ck["torch_rng"])
-        step, elapsed, history = ck["step"], ck["elapsed"], ck["history"]
-        print(f"resuming {ck_path} at step {step}/{cfg.steps}", file=sys.stderr)
+    loop = TrainLoop(cfg.steps, opt, sched, state={"model": model, "latents": latents},
+                     extra={"garment_ids": ids, "config": asdict(cfg)}, on_load=garment_check(ids),
+                     checkpoint=run_dir / "checkpoint.pt", seed=cfg.seed, resume=resume,
+                     checkpoint_seconds=cfg.checkpoint_seconds, stop_at=stop_at, time_limit=time_limit,
+                     progress=progress, desc=f"sdf {cfg.garment_class} {cfg.variant}",
+                     postfix=lambda t: {"loss": f"{t['loss']:.4f}", "sdf": f"{t['sdf']:.4f}",
+                                        "nrm": f"{t['normal']:.3f}", "eik": f"{t['eikonal']:.3f}"})
 
-    def save_ck():
-        atomic_torch_save({"model": model.state_dict(), "latents": latents.detach().clone(),
-                           "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                           "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "step": step,
-                           "elapsed": elapsed, "history": history, "garment_ids": ids, "config": asdict(cfg)}, ck_path)
-
-    t_last, t0 = time.time(), time.time() - elapsed
-    bar = tqdm(total=cfg.steps, initial=step, desc=f"sdf {cfg.garment_class} {cfg.variant}", unit="step",
-               disable=not progress)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    terms = {}
-    t_call = time.time()
-    while step < cfg.steps and (stop_at is None or step < stop_at) and \
-            (time_limit is None or time.time() - t_call < time_limit):
-        gids = rng.choice(len(ids), size=cfg.garments_per_batch, replace=len(ids) < cfg.garments_per_batch)
-        xv, sv, xs, ns = _batch(samples, gids, cfg, rng)
+    def step(loop: TrainLoop) -> dict:
+        gids = loop.rng.choice(len(ids), size=cfg.garments_per_batch, replace=len(ids) < cfg.garments_per_batch)
+        xv, sv, xs, ns = _batch(samples, gids, cfg, loop.rng)
         res = sdf_loss(model, latents[torch.from_numpy(gids)], xv, sv, xs, ns, lambda_grad=lambda_grad,
                        lambda_reg=cfg.lambda_reg, clamp=cfg.clamp)
-        opt.zero_grad(set_to_none=True)
-        res["loss"].backward()
-        opt.step(); sched.step()
-        step += 1
-        terms = {k: float(v.detach()) for k, v in res.items()}
-        if step % 25 == 0 or step == cfg.steps or step == 1:
-            history.append({"step": step, **terms})
-            bar.set_postfix(loss=f"{terms['loss']:.4f}", sdf=f"{terms['sdf']:.4f}", nrm=f"{terms['normal']:.3f}",
-                            eik=f"{terms['eikonal']:.3f}")
-        bar.update(1)
-        elapsed = time.time() - t0
-        if time.time() - t_last > cfg.checkpoint_seconds:
-            save_ck(); t_last = time.time()
-    bar.close()
-    elapsed = time.time() - t0
-    save_ck()
-    summary = {"variant": cfg.variant, "garments": len(ids), "steps": step, "complete": step >= cfg.steps, "seconds": round(elapsed, 1),
-               "final": terms, "train_config": asdict(cfg), "command": command, "data": str(data_dir)}
+        loop.optimise(res["loss"])
+        return res
+
+    loop.run(step)
+    summary = {"variant": cfg.variant, "garments": len(ids), "steps": loop.step, "complete": loop.complete,
+               "seconds": round(loop.elapsed, 1), "final": loop.terms, "train_config": asdict(cfg), "command": command,
+               "data": str(data_dir)}
     save_sdf(out, model, latents.detach(), cfg.garment_class, ids, extra={"training": summary})
     (run_dir / "summary.json").write_text(json.dumps({**summary, "out": str(out)}, indent=1))
     return {**summary, "out": str(out)}

@@ -21,20 +21,21 @@
 Per sequence, what depends only on canonical points (𝒲(x) = w(x)𝒲 and Δx_β(x) = w(x)B_s(β),
 one β per sequence) is computed once with the frozen w, so a step costs the Δx_θ MLPs, LBS
 and the body-SDF queries. Adam lr 1e-3 (the paper's), halved at 60 % and 85 % of the run.
-Both trainers checkpoint atomically into their run folder and resume with ``--resume``.
+Both run in :class:`dig_models.training.TrainLoop`: they checkpoint atomically into their run folder
+and resume with ``--resume``.
 """
 from __future__ import annotations
 
 import json
-import sys
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from dig_models.files import atomic_json, atomic_torch_save
 from dig_models.lazy import no_grad
-from dig_models.train_sdf import DEFAULT_DATA, atomic_torch_save, load_checkpoint, train_sequences
+from dig_models.train_sdf import DEFAULT_DATA, garment_check, train_sequences
+from dig_models.training import TrainLoop, seed_everything
 
 
 @dataclass(frozen=True)
@@ -143,70 +144,14 @@ def load_skin_targets(seq: dict) -> dict[str, np.ndarray]:
         raise ValueError(f"{path}: not a valid skinning-target file ({type(e).__name__}: {e})") from None
 
 
-class _Trainer:
-    """Step counting, tqdm, timed atomic checkpoints and resume shared by both trainers."""
-
-    def __init__(self, run_dir: Path, ids: list[str], cfg, modules: dict, opt, sched, resume: bool, desc: str,
-                 progress: bool, stop_at: int | None = None, time_limit: float | None = None):
-        import torch
-        from tqdm import tqdm
-
-        self.stop_at, self.time_limit, self.t_call = stop_at, time_limit, time.time()
-
-        self.run_dir, self.ids, self.cfg, self.modules, self.opt, self.sched = run_dir, ids, cfg, modules, opt, sched
-        self.ck_path = run_dir / "checkpoint.pt"
-        self.rng = np.random.default_rng(cfg.seed)
-        self.step, self.elapsed, self.history = 0, 0.0, []
-        if resume and self.ck_path.is_file():
-            ck = load_checkpoint(self.ck_path, ids)
-            for k, m in modules.items():
-                m.load_state_dict(ck["modules"][k])
-            opt.load_state_dict(ck["optimizer"]); sched.load_state_dict(ck["scheduler"])
-            self.rng.bit_generator.state = ck["rng"]
-            torch.set_rng_state(ck["torch_rng"])
-            self.step, self.elapsed, self.history = ck["step"], ck["elapsed"], ck["history"]
-            print(f"resuming {self.ck_path} at step {self.step}/{cfg.steps}", file=sys.stderr)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        self.t0, self.t_last = time.time() - self.elapsed, time.time()
-        self.bar = tqdm(total=cfg.steps, initial=self.step, desc=desc, unit="step", disable=not progress)
-        self.terms: dict[str, float] = {}
-
-    @property
-    def complete(self) -> bool:
-        return self.step >= self.cfg.steps
-
-    @property
-    def done(self) -> bool:
-        """Complete, or stopped early by ``stop_at`` / ``time_limit`` (as an interruption)."""
-        return self.complete or (self.stop_at is not None and self.step >= self.stop_at) or \
-            (self.time_limit is not None and time.time() - self.t_call > self.time_limit)
-
-    def save(self) -> None:
-        import torch
-        atomic_torch_save({"modules": {k: m.state_dict() for k, m in self.modules.items()},
-                           "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
-                           "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-                           "step": self.step, "elapsed": self.elapsed, "history": self.history,
-                           "garment_ids": self.ids, "config": asdict(self.cfg)}, self.ck_path)
-
-    def update(self, terms: dict[str, torch.Tensor]) -> None:
-        self.opt.zero_grad(set_to_none=True)
-        terms["loss"].backward()
-        self.opt.step(); self.sched.step()
-        self.step += 1
-        self.terms = {k: float(v.detach()) for k, v in terms.items()}
-        if self.step % 25 == 0 or self.done or self.step == 1:
-            self.history.append({"step": self.step, **self.terms})
-            self.bar.set_postfix({k: f"{v:.4g}" for k, v in self.terms.items()})
-        self.bar.update(1)
-        self.elapsed = time.time() - self.t0
-        if time.time() - self.t_last > self.cfg.checkpoint_seconds:
-            self.save(); self.t_last = time.time()
-
-    def finish(self) -> None:
-        self.bar.close()
-        self.elapsed = time.time() - self.t0
-        self.save()
+def _loop(run_dir: Path, ids: list[str], cfg, modules: dict, opt, sched, resume: bool, desc: str, progress: bool,
+          stop_at: int | None, time_limit: float | None):
+    """The :class:`dig_models.training.TrainLoop` of both trainers: ``modules`` under the
+    checkpoint's ``modules``, timed checkpoints in ``run_dir/checkpoint.pt``."""
+    return TrainLoop(cfg.steps, opt, sched, state={"modules": modules}, extra={"garment_ids": ids, "config": asdict(cfg)},
+                     on_load=garment_check(ids), checkpoint=run_dir / "checkpoint.pt", seed=cfg.seed, resume=resume,
+                     checkpoint_seconds=cfg.checkpoint_seconds, stop_at=stop_at, time_limit=time_limit,
+                     progress=progress, desc=desc)
 
 
 def _schedule(opt, steps: int):
@@ -274,17 +219,20 @@ def train_blend(cfg: BlendTrainConfig, data_dir, run_dir, out, body, resume: boo
     if int(idx.max()) >= body.num_vertices:
         raise ValueError(f"{data_dir}: skinning targets index body vertex {int(idx.max())}, but body "
                          f"{body.name} has {body.num_vertices}; preprocess with the same --body")
-    torch.manual_seed(cfg.seed)
+    seed_everything(cfg.seed)
     model = GarmentSkinning(_skinning_config(body, cfg), with_pose_displacement=False)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = _schedule(opt, cfg.steps)
-    tr = _Trainer(Path(run_dir), ids, cfg, {"model": model}, opt, sched, resume, f"blend {cfg.garment_class}", progress,
-                  stop_at, time_limit)
-    while not tr.done:
-        b = torch.from_numpy(tr.rng.integers(0, len(pts), cfg.batch_points))
+    tr = _loop(Path(run_dir), ids, cfg, {"model": model}, opt, sched, resume, f"blend {cfg.garment_class}", progress,
+               stop_at, time_limit)
+
+    def step(loop) -> dict:
+        b = torch.from_numpy(loop.rng.integers(0, len(pts), cfg.batch_points))
         kl = skinning_kl(model.weight_field.logits(pts[b]), idx[b], wts[b])
-        tr.update({"loss": kl})
-    tr.finish()
+        loop.optimise(kl)
+        return {"loss": kl}
+
+    tr.run(step)
     summary = {"stage": "blend", "garments": len(ids), "points": int(len(pts)), "steps": tr.step, "complete": tr.complete,
                "seconds": round(tr.elapsed, 1), "final": tr.terms, "train_config": asdict(cfg), "command": command,
                "data": str(data_dir), "body": body.name}
@@ -461,7 +409,7 @@ def train_deform(cfg: DeformTrainConfig, data_dir, run_dir, out, blend_path, bod
     seqs = _first_garments(train_sequences(data_dir, cfg.garment_class, need=("skin_targets.npz", "preprocess.json")),
                            cfg.max_garments)
     ids = [s["id"] for s in seqs]
-    torch.manual_seed(cfg.seed)
+    seed_everything(cfg.seed)
     model = GarmentSkinning(_skinning_config(body, bcfg, cfg), with_pose_displacement=True)
     model.weight_field.load_state_dict(blend.weight_field.state_dict())
     model.weight_field.requires_grad_(False)
@@ -472,14 +420,18 @@ def train_deform(cfg: DeformTrainConfig, data_dir, run_dir, out, blend_path, bod
     data = _prepared_sequences(Path(run_dir), seqs, model, body, canonical_query, cfg, blend_path, progress)
     opt = torch.optim.Adam(model.pose_displacement.parameters(), lr=cfg.lr)
     sched = _schedule(opt, cfg.steps)
-    tr = _Trainer(Path(run_dir), ids, cfg, {"pose_displacement": model.pose_displacement}, opt, sched, resume,
+    tr = _loop(Path(run_dir), ids, cfg, {"pose_displacement": model.pose_displacement}, opt, sched, resume,
                   f"deform {cfg.garment_class}", progress, stop_at, time_limit)
-    while not tr.done:
-        sd = data[int(tr.rng.integers(len(data)))]
-        frames = torch.from_numpy(tr.rng.choice(len(sd.targets), size=min(cfg.frames_per_step, len(sd.targets)),
-                                                replace=False))
-        tr.update(deform_step_loss(model, body, posed_query, sd, frames, cfg, tr.rng))
-    tr.finish()
+
+    def step(loop) -> dict:
+        sd = data[int(loop.rng.integers(len(data)))]
+        frames = torch.from_numpy(loop.rng.choice(len(sd.targets), size=min(cfg.frames_per_step, len(sd.targets)),
+                                                  replace=False))
+        terms = deform_step_loss(model, body, posed_query, sd, frames, cfg, loop.rng)
+        loop.optimise(terms["loss"])
+        return terms
+
+    tr.run(step)
     summary = {"stage": "deform", "garments": len(ids), "train_frames": int(sum(len(d.targets) for d in data)),
                "steps": tr.step, "complete": tr.complete, "seconds": round(tr.elapsed, 1), "final": tr.terms, "train_config": asdict(cfg),
                "command": command, "data": str(data_dir), "blend": str(blend_path), "body": body.name}
@@ -585,9 +537,7 @@ def run_train_ensemble(args) -> int:
                              "--out", args.out])
     run_dir = Path(args.run_dir) if args.run_dir else Path(args.out).parent
     run_dir.mkdir(parents=True, exist_ok=True)
-    tmp = run_dir / "summary.json.tmp"
-    tmp.write_text(json.dumps(s, indent=1))
-    tmp.replace(run_dir / "summary.json")
+    atomic_json(run_dir / "summary.json", s, indent=1)
     print(f"{args.out}: Δx_θ = mean of {len(args.members)} {args.garment} networks")
     return 0
 

@@ -98,9 +98,9 @@ def test_sdf_trainer_learns_resumes_and_loads(tiny_data, tmp_path):
     ca = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
     cb = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
     assert cb["step"] == 40
-    assert torch.allclose(ca["latents"], cb["latents"], atol=1e-6)
+    assert torch.equal(ca["latents"], cb["latents"])  # bit for bit
     for k in ca["model"]:
-        assert torch.allclose(ca["model"][k], cb["model"][k], atol=1e-6), k
+        assert torch.equal(ca["model"][k], cb["model"][k]), k
 
     gm = load_garment_model("upper", path=tmp_path / "w", skinning=False)
     assert gm.latents.shape == (2, 12) and gm.meta["sdf"]["garment_ids"] == sorted(gm.meta["sdf"]["garment_ids"])

@@ -131,7 +131,7 @@ def test_blend_then_deform_learn_resume_and_load(tiny_data, tmp_path, anny_body,
     a = torch.load(tmp_path / "d" / "checkpoint.pt", weights_only=False)["modules"]["pose_displacement"]
     b = torch.load(tmp_path / "d2" / "checkpoint.pt", weights_only=False)["modules"]["pose_displacement"]
     for k in a:
-        assert torch.allclose(a[k], b[k], atol=1e-6), k
+        assert torch.equal(a[k], b[k]), k  # bit for bit
 
     # the cache is per sequence: a new run folder holding a copy reuses the unchanged sequences
     # and prepares a sequence again only when its files changed
