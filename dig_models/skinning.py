@@ -192,11 +192,6 @@ class DrapeInputs:
     top_weight: torch.Tensor
     pose_matrices: torch.Tensor | None = None
 
-    @property
-    def blend(self) -> torch.Tensor | None:
-        """The former name of :attr:`pose_matrices`, read-only."""
-        return self.pose_matrices
-
 
 # points per chunk of the weight field: bounds the (chunk, N_B) softmax in memory
 WEIGHT_CHUNK = 4096

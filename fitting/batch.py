@@ -446,17 +446,15 @@ def run_batch(items: list[BatchItem], out: str | Path, job: FitJob = FitJob(), w
 def _cmd_batch(args) -> int:
     import sys
 
-    from fitting.fit_command import fit_config
+    from fitting.fit_command import FitFlags
 
-    fit_config(args.iters, args.resolution, args.seed, args.collision_margin, pose_space=args.pose_space,
-               choose_after=args.choose_after, overrides=args.set)  # bad flags fail before DIR is touched
+    flags = FitFlags.from_args(args)
+    flags.config()  # bad flags fail before DIR is touched
     items = list_items(args.input)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out}: exists and is not a folder")
-    job = FitJob(args.labels, args.garments, args.iters, args.resolution, args.seed, args.device, args.body,
-                 args.weights, args.skinning, args.collision_margin, not args.no_latent_search, args.pose_space,
-                 args.deterministic, args.choose_after, tuple(args.set))
+    job = FitJob(args.labels, args.garments, args.device, args.body, args.weights, args.skinning, flags)
     summary = run_batch(items, out, job, args.workers, args.ray, show_progress=not args.no_progress)
     print(f"dig batch: {summary.line(out)}", file=sys.stderr if summary.failed else sys.stdout)
     return 1 if summary.failed else 0
@@ -478,9 +476,6 @@ def register(sub) -> None:
                                                          "an address (host:port or ray://...) joins one")
     p.add_argument("--labels", default="cihp", choices=("cihp", "lip", "atr", "simple"), help="label convention")
     p.add_argument("--garments", default="auto", help="auto, upper, lower or upper,lower")
-    p.add_argument("--iters", type=int, help="total iterations per fit (default: FitConfig.iters)")
-    p.add_argument("--resolution", type=int, default=256, help="longest side of the rendered masks")
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="Mitsuba device")
     p.add_argument("--body", default="anny", help="body model: anny or smpl:PATH")
     p.add_argument("--weights", help="folder with {class}_sdf/_skinning.safetensors (default: shipped); "

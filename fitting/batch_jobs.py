@@ -14,28 +14,23 @@ import traceback
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from fitting.fit_command import FitFlags
+
 logger = logging.getLogger("fitting.batch")  # the per-item logs name `dig batch`'s logger
 
 
 @dataclass(frozen=True)
 class FitJob:
-    """Fit options shared by every item (the `dig fit` flags); item.json may override some."""
+    """Fit options shared by every item; item.json may override labels, garments, person,
+    iters, resolution and seed. ``fit``: the fit flags (`dig batch` declares them as `dig fit` does)."""
 
     labels: str = "cihp"
     garments: str = "auto"
-    iters: int | None = None
-    resolution: int = 256
-    seed: int = 0
     device: str = "auto"
     body: str = "anny"
     weights: str | None = None
     skinning: str = "learned"
-    collision_margin: float | None = None  # None: FitConfig's default
-    latent_search: bool = True
-    pose_space: str | None = None  # None: FitConfig's default
-    deterministic: bool = False
-    choose_after: str = "body"
-    overrides: tuple = ()  # --set FIELD=VALUE strings
+    fit: FitFlags = FitFlags()
 
 
 _WORKER: dict = {}  # cache: threads already configured in this process
@@ -101,7 +96,7 @@ def fit_payload(name: str, payload: dict, options: dict, job: FitJob, threads: i
         logger.info("item %s on %s (pid %d, %d threads): options %s", name, os.uname().nodename, os.getpid(),
                     threads, options)
         setup_worker(threads, job.device)
-        from fitting.fit_command import fit_config, read_inputs, run_fit
+        from fitting.fit_command import read_inputs, run_fit
 
         local = {}
         for role, (orig, data) in payload.items():
@@ -110,13 +105,11 @@ def fit_payload(name: str, payload: dict, options: dict, job: FitJob, threads: i
             p.write_bytes(data)
             local[role] = str(p)
             renames[str(p)] = orig
-        opt = {**{"labels": job.labels, "garments": job.garments, "seed": job.seed, "iters": job.iters,
-                  "resolution": job.resolution}, **options}
+        opt = {"labels": job.labels, "garments": job.garments, **options}
         inputs = read_inputs(local["seg"], opt["labels"], local.get("photo"), local.get("inst"), opt.get("person"),
                              local.get("keypoints"), local.get("camera"), None, opt["garments"])
         inputs = replace(inputs, source=payload["seg"][0])
-        cfg = fit_config(opt["iters"], opt["resolution"], opt["seed"], job.collision_margin, job.latent_search,
-                         job.pose_space, job.deterministic, job.choose_after, job.overrides)
+        cfg = replace(job.fit, **{k: opt[k] for k in ("iters", "resolution", "seed") if k in opt}).config()
         result = run_fit(inputs, str(tmp / "out"), cfg, job.body, job.device, job.weights, job.skinning,
                          show_progress=False)
         files = {p.name: p.read_bytes() for p in sorted((tmp / "out").iterdir()) if p.is_file()}

@@ -368,7 +368,7 @@ def run_eval_real(root: str, out: str, config, variants=VARIANTS, tolerance: flo
 
 
 def _cmd_eval_real(args) -> int:
-    from fitting.fit_command import fit_config
+    from fitting.fit_command import FitFlags
 
     variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
     bad = [v for v in variants if v not in VARIANTS]
@@ -377,8 +377,7 @@ def _cmd_eval_real(args) -> int:
                          f"{', '.join(VARIANTS)}")
     if not args.boundary_tolerance > 0:
         raise ValueError(f"--boundary-tolerance must be > 0 pixels, got {args.boundary_tolerance}")
-    cfg = fit_config(args.iters, args.resolution, args.seed, args.collision_margin, not args.no_latent_search,
-                     args.pose_space, args.deterministic, args.choose_after, args.set)
+    cfg = FitFlags.from_args(args).config()
     t0 = time.perf_counter()
     doc = run_eval_real(args.dir, args.out, cfg, variants, args.boundary_tolerance)
     print((Path(args.out) / "eval_real.md").read_text(), end="")
@@ -397,9 +396,6 @@ def register_eval(esub) -> None:
     p.add_argument("dir", help="folder of cases in the `dig batch` item layout")
     p.add_argument("--out", required=True, help="output folder (resumable)")
     p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated subset of {', '.join(VARIANTS)}")
-    p.add_argument("--iters", type=int, help="iterations per fit (default: FitConfig.iters)")
-    p.add_argument("--resolution", type=int, default=256, help="longest side of the rendered masks")
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--boundary-tolerance", type=float, default=3.0, help="pixels")
     add_fit_config_flags(p)
     p.set_defaults(func=_cmd_eval_real)

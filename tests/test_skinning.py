@@ -149,10 +149,3 @@ def test_ensemble_drapes_with_the_mean_displacement_and_round_trips(anny_body, t
     with pytest.raises(ValueError, match="at least 2"):
         build_ensemble("upper", [tmp_path / "a.safetensors"], tmp_path / "f.safetensors")
     assert not (tmp_path / "f.safetensors").exists()
-
-
-def test_drape_inputs_blend_is_the_former_name_of_pose_matrices():
-    m = torch.zeros(1, 2, 3, 4)
-    d = DrapeInputs(torch.zeros(1, 2, 3), torch.zeros(2, 5), torch.zeros(2, 1, dtype=torch.long), torch.ones(2, 1), m)
-    assert d.pose_matrices is m and d.blend is m
-    assert DrapeInputs(d.points, d.skin_weights, d.top_index, d.top_weight).blend is None

@@ -135,14 +135,14 @@ class GarmentSurfaces:
             g.cache = DrapeInputs(
                 torch.cat([c.points, fresh.points], 1), torch.cat([c.skin_weights, fresh.skin_weights]),
                 torch.cat([c.top_index, fresh.top_index]), torch.cat([c.top_weight, fresh.top_weight]),
-                None if c.blend is None else torch.cat([c.blend, fresh.blend], 1))
+                None if c.pose_matrices is None else torch.cat([c.pose_matrices, fresh.pose_matrices], 1))
             idx = torch.from_numpy(idx)
             idx[new] = base + torch.arange(int(new.sum()))
         else:
             idx = torch.from_numpy(idx)
         c = g.cache
         return DrapeInputs(points[None], c.skin_weights[idx], c.top_index[idx], c.top_weight[idx],
-                           None if c.blend is None else c.blend[:, idx])
+                           None if c.pose_matrices is None else c.pose_matrices[:, idx])
 
     def _garment_points(self, g: GarmentState, with_latent_grad: bool) -> torch.Tensor:
         """(1, V, 3) canonical vertices; with ∂x/∂z when the latent is optimised."""
