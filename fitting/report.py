@@ -3,8 +3,9 @@
 Files (camera frame, metres): ``body.obj``, ``upper.obj``, ``lower.obj``,
 ``upper_canonical.obj``, ``lower_canonical.obj``, ``params.json``, ``report.json``,
 ``overlay.png``, ``masks.png`` (rows: body, upper, lower; columns: target | fit |
-difference), ``loss.png``. They are written into a hidden temporary folder beside the
-output folder and moved in only when all exist, so a failed run leaves nothing behind.
+difference), ``loss.png`` (loss terms per iteration and IoU per stage, :mod:`fitting.plots`).
+They are written into a hidden temporary folder beside the output folder and moved in only
+when all exist, so a failed run leaves nothing behind.
 """
 from __future__ import annotations
 
@@ -19,6 +20,8 @@ import torch
 
 from dig_models.files import write_mesh
 from fitting.fit import FitResult
+from fitting.labels import DIG_CLASSES
+from fitting.plots import write_loss_png
 
 CLASS_COLOURS = np.array([[230, 180, 140], [60, 120, 220], [220, 80, 60]], dtype=np.float32)  # body, upper, lower (RGB)
 
@@ -31,6 +34,11 @@ def _write_png(path: Path, rgb: np.ndarray) -> None:
 
     if not cv2.imwrite(str(path), cv2.cvtColor(np.clip(rgb, 0, 255).astype(np.uint8), cv2.COLOR_RGB2BGR)):
         raise OSError(f"{path}: could not write the image")
+
+
+def class_colours() -> dict[str, tuple[int, int, int]]:
+    """Class name -> the RGB colour (0..255) the overlay gives it."""
+    return {c: tuple(int(v) for v in rgb) for c, rgb in zip(DIG_CLASSES, CLASS_COLOURS)}
 
 
 def colourise(masks: np.ndarray) -> np.ndarray:
@@ -67,34 +75,6 @@ def masks_image(result: FitResult) -> np.ndarray:
         rows.append(np.concatenate([grey(t[..., c]), sep, grey(p[..., c]), sep, diff], axis=1))
     sep = np.full((2, rows[0].shape[1], 3), 128.0)
     return np.concatenate([rows[0], sep, rows[1], sep, rows[2]], axis=0)
-
-
-def loss_image(history: list[dict], size: tuple[int, int] = (640, 360)) -> np.ndarray:
-    """Loss curves (total and each term) with stage boundaries, drawn with OpenCV."""
-    import cv2
-
-    w, h = size
-    img = np.full((h, w, 3), 255, np.uint8)
-    if not history:
-        return img
-    keys = sorted({k for rec in history for k in rec if k not in ("stage", "iteration")}, key=lambda k: k != "total")
-    n = len(history)
-    vmax = max(max(rec.get(k, 0.0) for rec in history) for k in keys) or 1.0
-    pad = 30
-    colours = [(0, 0, 0), (220, 60, 60), (60, 120, 220), (40, 160, 60), (200, 120, 0), (140, 60, 200), (0, 160, 160),
-               (120, 120, 120)]
-    for i in range(1, n):
-        if history[i]["stage"] != history[i - 1]["stage"]:
-            x = pad + int((w - 2 * pad) * i / max(n - 1, 1))
-            cv2.line(img, (x, pad), (x, h - pad), (200, 200, 200), 1)
-    for ki, k in enumerate(keys):
-        pts = [(pad + int((w - 2 * pad) * i / max(n - 1, 1)), h - pad - int((h - 2 * pad) * rec.get(k, 0.0) / vmax))
-               for i, rec in enumerate(history) if k in rec]
-        if len(pts) > 1:
-            cv2.polylines(img, [np.array(pts, np.int32)], False, colours[ki % len(colours)], 1, cv2.LINE_AA)
-        cv2.putText(img, k, (pad + 5, pad + 14 * ki + 10), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colours[ki % len(colours)], 1)
-    cv2.putText(img, f"iterations 0..{n - 1}, max {vmax:.3f}", (pad, h - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
-    return img[..., ::-1].copy()  # BGR drawing → RGB
 
 
 def write_outputs(out_dir: str | Path, result: FitResult, body_model_name: str, body_faces: torch.Tensor,
@@ -140,7 +120,7 @@ def write_outputs(out_dir: str | Path, result: FitResult, body_model_name: str, 
         (tmp / "report.json").write_text(json.dumps(report, indent=2))
         _write_png(tmp / "overlay.png", overlay_image(result, photo, image_size, crop))
         _write_png(tmp / "masks.png", masks_image(result))
-        _write_png(tmp / "loss.png", loss_image(result.history))
+        write_loss_png(tmp / "loss.png", result.history, result.stage_iou, class_colours())
         out_dir.mkdir(parents=True, exist_ok=True)
         # the folder's commit, not a file write (so not dig_models.files): each file is complete in tmp
         for f in sorted(tmp.iterdir()):
