@@ -308,9 +308,16 @@ def _cmd(args) -> int:
             raise ValueError(f"--variants: unknown fit {v!r}; expected some of {', '.join(VARIANTS)}")
     check_iters(args.iters)  # before torch is imported
     from fitting.fit import config_overrides
+    from fitting.fit_command import FitFlags
 
-    overrides = config_overrides(args.set)
-    check_iters(args.iters, overrides)
+    flags = FitFlags.from_args(args)
+    check_iters(args.iters, config_overrides(list(flags.overrides)))
+    flags.config()  # every flag validated before the folder is made
+    # the fit flags as FitConfig fields, --set last (as in `dig fit`)
+    named = {k: getattr(flags, k) for k in ("collision_margin", "pose_space", "pose_choice")
+             if getattr(flags, k) is not None}
+    overrides = {**named, **({"deterministic": True} if flags.deterministic else {}),
+                 **config_overrides(list(flags.overrides))}
     summary = run_eval(args.n, args.out, args.data, args.iters, args.seed, args.resolution, variants,
                        latent_search=not args.no_latent_search, surface_tracking=not args.no_surface_tracking,
                        overrides=overrides, only=_item_numbers(args.items), max_yaw=args.max_yaw)
@@ -330,13 +337,12 @@ def _item_numbers(text: str | None) -> tuple[int, ...] | None:
 
 def register_eval(esub) -> None:
     """Add ``dig eval synthetic`` to the ``dig eval`` group (:mod:`fitting.eval_commands`)."""
+    from fitting.fit_command import add_fit_config_flags
+
     p = esub.add_parser("synthetic", help="fit rendered held-out garments; CD/NC/IR/MVE vs a baseline")
     p.add_argument("--n", type=int, default=20, help="number of rendered frames")
     p.add_argument("--out", required=True, help="output folder (resumable)")
     p.add_argument("--data", default="datasets/dig_default", help="dataset made by `dig data make`")
-    p.add_argument("--iters", type=int, help="iterations per fit, >= 1 (default: FitConfig.iters)")
-    p.add_argument("--resolution", type=int, default=256, help="rendered label-map size")
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--items", metavar="K,K,...",
                    help="fit only these item numbers of the --n picked (e.g. 8 or 3,8), numbered and seeded as "
                         "in the full run: a cheap check of one item")
@@ -344,14 +350,10 @@ def register_eval(esub) -> None:
                    help="fits per item, comma-separated (default: ours, ours_gt_body, baseline, smplicit; also "
                         "ours_no_init: body and garments from the keypoints and masks alone, no body initialisation, "
                         "as `dig fit` without --body-init); a rerun fits only the variants an item's results.json lacks")
-    p.add_argument("--no-latent-search", action="store_true",
-                   help="every fit starts z at the mean code (as `dig fit --no-latent-search`), for the A/B")
     p.add_argument("--no-surface-tracking", action="store_true",
                    help="garment vertices stay put between re-extractions (FitConfig.surface_tracking=False), "
                         "for the A/B")
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override a fitting.fit.FitConfig field for every fit (e.g. --set garment_lr_final=0.1), "
-                        "for an A/B; recorded in the folder's settings.json")
+    add_fit_config_flags(p)  # the fit flags of `dig fit`; --resolution is also the rendered label map's size
     p.add_argument("--max-yaw", type=float, default=0.0, metavar="DEG",
                    help="turn each item's person about the vertical by a seeded random angle within ±DEG degrees "
                         "(default 0: facing the camera, as the draped data are)")

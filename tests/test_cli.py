@@ -101,6 +101,20 @@ def test_eval_synthetic_refuses_set_iters_zero(tmp_path, capsys):
     assert not out.exists()
 
 
+def test_eval_synthetic_takes_the_fit_flags_of_dig_fit(tmp_path, monkeypatch):
+    """`dig eval synthetic` declares the fit flags `dig fit` and `dig batch` declare; the named
+    ones reach every fit as FitConfig fields, ``--set`` last."""
+    import fitting.eval_synthetic as es
+
+    seen = {}
+    monkeypatch.setattr(es, "run_eval", lambda *a, **kw: seen.update(args=a, **kw) or {"n_items": 0})
+    monkeypatch.setattr(es, "table_markdown", lambda summary, n: "")
+    assert main(["eval", "synthetic", "--out", str(tmp_path / "e"), "--iters", "12", "--seed", "3",
+                 "--pose-choice", "end", "--collision-margin", "0.002", "--deterministic", "--no-latent-search",
+                 "--set", "collision_margin=0.003", "--set", "spp=2"]) == 0
+    assert seen["args"][3:5] == (12, 3) and seen["latent_search"] is False
+    assert seen["overrides"] == {"pose_choice": "end", "collision_margin": 0.003, "deterministic": True, "spp": 2}
+
 def test_eval_synthetic_iters_check_imports_nothing_heavy():
     r = subprocess.run([sys.executable, "-c", "import sys; from fitting.cli import main; "
                         "rc = main(['eval', 'synthetic', '--iters', '0', '--out', 'unused']); "
