@@ -3,7 +3,9 @@
 Files (camera frame, metres): ``body.obj``, ``upper.obj``, ``lower.obj``,
 ``upper_canonical.obj``, ``lower_canonical.obj``, ``params.json``, ``report.json``,
 ``overlay.png``, ``masks.png`` (rows: body, upper, lower; columns: target | fit |
-difference), ``loss.png`` (loss terms per iteration and IoU per stage, :mod:`fitting.plots`).
+difference), ``loss.png`` (loss terms per iteration and IoU per stage, :mod:`fitting.plots`),
+``fit.glb`` (body, garments and camera in one glTF binary) and, with a garment,
+``canonical.glb`` (the ``*_canonical`` garments) (:mod:`fitting.gltf`).
 They are written into a hidden temporary folder beside the output folder and moved in only
 when all exist, so a failed run leaves nothing behind.
 """
@@ -20,6 +22,7 @@ import torch
 
 from dig_models.files import write_mesh
 from fitting.fit import FitResult
+from fitting.gltf import write_canonical_glb, write_fit_glb
 from fitting.labels import DIG_CLASSES
 from fitting.plots import write_loss_png
 
@@ -87,10 +90,12 @@ def write_outputs(out_dir: str | Path, result: FitResult, body_model_name: str, 
     try:
         write_mesh(tmp / "body.obj", result.body_vertices, body_faces, OBJ_HEADER)
         garments = {}
+        posed, canonical = {"body": (result.body_vertices, body_faces)}, {}
         for name, g in result.garments.items():
             if name in result.garment_vertices:
                 write_mesh(tmp / f"{name}.obj", result.garment_vertices[name], g.faces, OBJ_HEADER)
                 write_mesh(tmp / f"{name}_canonical.obj", g.vertices, g.faces, OBJ_HEADER)
+                posed[name], canonical[name] = (result.garment_vertices[name], g.faces), (g.vertices, g.faces)
             garments[name] = {"z": g.z.detach().tolist(), "extractions": g.extractions,
                               "skinning_points_evaluated": g.evaluated_points,
                               "vertices": int(g.vertices.shape[0]) if g.vertices is not None else 0}
@@ -121,6 +126,9 @@ def write_outputs(out_dir: str | Path, result: FitResult, body_model_name: str, 
         _write_png(tmp / "overlay.png", overlay_image(result, photo, image_size, crop))
         _write_png(tmp / "masks.png", masks_image(result))
         write_loss_png(tmp / "loss.png", result.history, result.stage_iou, class_colours())
+        write_fit_glb(tmp / "fit.glb", posed, class_colours(), result.camera)
+        if canonical:
+            write_canonical_glb(tmp / "canonical.glb", canonical, class_colours())
         out_dir.mkdir(parents=True, exist_ok=True)
         # the folder's commit, not a file write (so not dig_models.files): each file is complete in tmp
         for f in sorted(tmp.iterdir()):

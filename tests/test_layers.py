@@ -32,7 +32,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
                  "dig_models.train_skinning"),
     "rendering": ("fitting.backend", "fitting.camera", "fitting.render"),
     "fitting": ("fitting.labels", "fitting.inputs", "fitting.people", "fitting.part_keypoints", "fitting.crop",
-                "fitting.limbs", "fitting.smplicit_fit", "fitting.fit", "fitting.plots", "fitting.report", "fitting.fit_command",
+                "fitting.limbs", "fitting.smplicit_fit", "fitting.fit", "fitting.plots", "fitting.gltf", "fitting.report", "fitting.fit_command",
                 "fitting.synthetic"),
     "evaluation": ("dig_models.eval_models", "fitting.eval_synthetic", "fitting.eval_real", "fitting.batch_jobs",
                    "fitting.batch_ray", "fitting.batch"),

@@ -1,12 +1,22 @@
-"""The fit's pictures: loss.png (matplotlib)."""
+"""The fit's pictures and scenes: loss.png (matplotlib), fit.glb / canonical.glb (trimesh), written
+from a hand-made FitResult (no fit is run)."""
 from __future__ import annotations
 
+import json
 import math
+import struct
 
+import numpy as np
+import pytest
+import torch
 from PIL import Image
 
+from fitting.camera import Camera
+from fitting.fit.state import BodyParams, FitResult, GarmentState
 from fitting.plots import SIZE_PX, loss_terms, stage_spans, write_loss_png
-from fitting.report import class_colours
+from fitting.report import class_colours, write_outputs
+
+CAM = Camera(90.0, 80.0, 33.0, 30.0, 64, 48)  # fx != fy, off-centre principal point, not square
 
 
 def fake_history(n=(5, 8, 6)) -> list[dict]:
@@ -27,6 +37,27 @@ IOU_PER_STAGE = {"global": {"body": 0.3, "upper": 0.0, "person": 0.6},
                  "garments": {"body": 0.6, "upper": 0.8, "person": 0.8}}
 
 
+def box(centre, half) -> tuple[torch.Tensor, torch.Tensor]:
+    """A closed box mesh (8 vertices, 12 triangles)."""
+    c = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float32) * half + centre
+    f = [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1], [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4],
+         [1, 5, 7], [1, 7, 3]]
+    return torch.from_numpy(c), torch.tensor(f)
+
+
+def fake_result() -> FitResult:
+    body_v, body_f = box([0.0, 0.0, 3.0], 0.4)
+    canon_v, canon_f = box([0.0, 0.2, 0.0], 0.3)
+    canon_v = torch.cat([canon_v, torch.tensor([[0.0, 0.0, 0.0]])])  # an unused vertex: counts must still match
+    upper = GarmentState(model=None, z=torch.zeros(4), vertices=canon_v, faces=canon_f)
+    masks = torch.zeros(CAM.height, CAM.width, 3)
+    masks[10:30, 20:40, 0] = 1
+    return FitResult(body=BodyParams(torch.zeros(1, 2), torch.zeros(1, 3, 3), torch.zeros(1, 3), torch.zeros(())),
+                     garments={"upper": upper}, body_vertices=body_v, garment_vertices={"upper": canon_v + 0.01},
+                     camera=CAM, masks=masks, target=masks.clone(), iou={"body": 1.0, "upper": 0.5},
+                     history=fake_history(), stage_iou=IOU_PER_STAGE)
+
+
 def test_loss_png_has_its_size_and_stays_small(tmp_path):
     p = tmp_path / "loss.png"
     write_loss_png(p, fake_history(), IOU_PER_STAGE, class_colours())
@@ -40,3 +71,48 @@ def test_loss_terms_and_stage_spans():
     assert loss_terms(h)[0] == "total" and set(loss_terms(h)) == {"total", "silhouette", "keypoints", "pose_prior",
                                                                  "iou", "latent_upper"}
     assert stage_spans(h) == [("global", 0, 2), ("body", 2, 5), ("garments", 5, 6)]
+
+
+def obj_vertices(path) -> int:
+    return sum(line.startswith("v ") for line in path.read_text().splitlines())
+
+
+def glb_json(path) -> dict:
+    raw = path.read_bytes()
+    assert raw[:4] == b"glTF"
+    n = struct.unpack("<I", raw[12:16])[0]
+    return json.loads(raw[20:20 + n])
+
+
+def test_fit_glb_holds_one_node_per_class_and_the_camera(tmp_path):
+    import trimesh
+
+    out = tmp_path / "out"
+    write_outputs(out, fake_result(), "anny", box([0, 0, 0], 1)[1], {}, {}, None, (CAM.width, CAM.height))
+    assert {"fit.glb", "canonical.glb", "loss.png", "body.obj", "upper.obj", "upper_canonical.obj"} <= {
+        p.name for p in out.iterdir()}
+    scene = trimesh.load(out / "fit.glb")
+    assert isinstance(scene, trimesh.Scene) and set(scene.geometry) == {"body", "upper"}
+    for name in ("body", "upper"):
+        assert len(scene.geometry[name].vertices) == obj_vertices(out / f"{name}.obj")
+    assert scene.camera is not None
+    yfov = 2 * math.atan(CAM.height / (2 * CAM.fy))
+    assert math.radians(scene.camera.fov[1]) == pytest.approx(yfov)
+    tree = glb_json(out / "fit.glb")
+    assert tree["cameras"][0]["perspective"]["aspectRatio"] == pytest.approx(CAM.width / CAM.height)
+    assert tree["cameras"][0]["perspective"]["yfov"] == pytest.approx(yfov)
+    # the meshes sit under a root turned 180° about x (OpenCV's y down, z forward to glTF's y up, z back)
+    root = next(n for n in tree["nodes"] if n.get("name") == "camera_frame")
+    assert np.allclose(np.array(root["matrix"]).reshape(4, 4), np.diag([1, -1, -1, 1]))
+    assert {tree["nodes"][i]["name"] for i in root["children"]} == {"body", "upper"}
+    colours = {m["name"]: np.array(m["pbrMetallicRoughness"]["baseColorFactor"][:3]) * 255 for m in tree["materials"]}
+    for name in ("body", "upper"):
+        assert np.allclose(colours[name], class_colours()[name], atol=0.5)
+    # a viewer's world: the body at +3 m along OpenCV's z is 3 m in front of the glTF camera (−z)
+    world = scene.dump(concatenate=False)
+    body = next(m for m in world if m.metadata.get("name") == "body" or len(m.vertices) == 8)
+    assert body.vertices[:, 2].mean() == pytest.approx(-3.0, abs=1e-5)
+
+    canon = trimesh.load(out / "canonical.glb")
+    assert set(canon.geometry) == {"upper"}
+    assert len(canon.geometry["upper"].vertices) == obj_vertices(out / "upper_canonical.obj") == 9
