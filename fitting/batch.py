@@ -365,6 +365,37 @@ def _payload(it: BatchItem) -> dict:
     return out
 
 
+class BatchProgress:
+    """The driver's progress: on a terminal a tqdm bar with each finished item's line above it;
+    on anything else (a file, a pipe) only one line per finished item, ``batch: [k/N] <line>``."""
+
+    def __init__(self, total: int, enabled: bool = True, stream=None):
+        import sys
+
+        from tqdm import tqdm
+
+        self.stream = sys.stderr if stream is None else stream
+        self.total, self.count = total, 0
+        tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.bar = tqdm(total=total, desc="batch", unit="item", dynamic_ncols=True, file=self.stream) \
+            if enabled and tty else None
+        self.lines = enabled and not tty
+
+    def item(self, msg: str, ok: int, failed: int) -> None:
+        """One item finished: ``msg`` its line; ``ok`` / ``failed`` the counts so far."""
+        self.count += 1
+        if self.bar is not None:
+            self.bar.write(msg)
+            self.bar.update(1)
+            self.bar.set_postfix(ok=ok, failed=failed)
+        elif self.lines:
+            print(f"batch: [{self.count}/{self.total}] {msg}", file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
 def run_batch(items: list[BatchItem], out: str | Path, job: FitJob = FitJob(), workers: int = 1,
               ray: str | None = None, show_progress: bool = True) -> BatchSummary:
     """Fit every item not yet complete in ``out``; returns what happened.
@@ -374,8 +405,6 @@ def run_batch(items: list[BatchItem], out: str | Path, job: FitJob = FitJob(), w
             ``ray``, the number of items per machine's cores (task ``num_cpus``).
         ray: None (local pool), ``'auto'`` (start a local Ray cluster) or a cluster address.
     """
-    from tqdm import tqdm
-
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
     out = Path(out)
@@ -396,7 +425,7 @@ def run_batch(items: list[BatchItem], out: str | Path, job: FitJob = FitJob(), w
     if workers > cores() and not ray:
         logger.warning("%d workers on %d cores: each gets 1 thread, the cores are oversubscribed", workers, cores())
     ok = []
-    bar = tqdm(total=len(todo), desc="batch", unit="item", disable=not show_progress, dynamic_ncols=True)
+    bar = BatchProgress(len(todo), show_progress)
 
     def done(res):
         writer.commit(res)
@@ -407,10 +436,7 @@ def run_batch(items: list[BatchItem], out: str | Path, job: FitJob = FitJob(), w
         else:
             msg = f"{res['item']}: FAILED: {res['error']}"
         logger.info(msg)
-        if show_progress:
-            bar.write(msg)
-        bar.update(1)
-        bar.set_postfix(ok=len(ok), failed=len(writer.failures))
+        bar.item(msg, len(ok), len(writer.failures))
 
     def tasks(runnable):
         # lazily: an item's input bytes are read only when a worker is about to take it

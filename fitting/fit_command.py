@@ -154,13 +154,60 @@ def build_fitter(inputs: FitInputs, config=None, body_spec: str = "anny", device
     return fitter, cam, full_cam, crop
 
 
+class FitProgress:
+    """The fit's progress callback (``Fitter(progress=...)``): on a terminal a tqdm bar; on
+    anything else (a file, a pipe, a batch log) one line per stage as it ends, e.g.
+    ``fit: global 30 iterations, loss 0.998, 4.3 s`` (iterations, the last total loss, seconds
+    since the previous line). A stage's run ends at its last iteration, or when another stage
+    (or the same stage from its start: ``pose_space='best'``'s second branch) begins."""
+
+    def __init__(self, total: int, enabled: bool = True, stream=None, desc: str = "fit"):
+        import sys
+
+        from tqdm import tqdm
+
+        self.stream = sys.stderr if stream is None else stream
+        self.desc = desc
+        tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.bar = tqdm(total=total, desc=desc, unit="it", leave=False, file=self.stream) if enabled and tty else None
+        self.lines = enabled and not tty
+        self._run = None  # [stage, iterations, last i, last total loss]
+        self._since = time.perf_counter()
+
+    def __call__(self, stage: str, i: int, n: int, terms: dict) -> None:
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"{stage} loss {terms['total']:.3f}")
+            self.bar.update(1)
+        if not self.lines:
+            return
+        if self._run is not None and (self._run[0] != stage or i != self._run[2] + 1):
+            self._line()
+        if self._run is None:
+            self._run = [stage, 0, i, 0.0]
+        self._run[1:] = [self._run[1] + 1, i, float(terms["total"])]
+        if i == n - 1:
+            self._line()
+
+    def _line(self) -> None:
+        stage, iters, _, loss = self._run
+        now = time.perf_counter()
+        print(f"{self.desc}: {stage} {iters} iteration{'s' if iters != 1 else ''}, loss {loss:.3f}, "
+              f"{now - self._since:.1f} s", file=self.stream, flush=True)
+        self._run, self._since = None, now
+
+    def close(self) -> None:
+        """The bar closed, or the line of a stage cut short written."""
+        if self.bar is not None:
+            self.bar.close()
+        if self._run is not None:
+            self._line()
+
+
 def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", device: str = "auto",
             weights: str | None = None, skinning: str = "learned", show_progress: bool = True,
             place_only: bool = False):
     """Fit and write the outputs; returns the :class:`fitting.fit.FitResult`. ``place_only``: the
     body placed with no image optimisation (:meth:`fitting.fit.Fitter.place`), the baseline."""
-    from tqdm import tqdm
-
     from fitting.camera import Camera
     from fitting.fit import FitConfig
     from fitting.report import write_outputs
@@ -168,17 +215,18 @@ def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", d
     config = config or FitConfig()
     t0 = time.perf_counter()
     h, w = inputs.labels.shape
-    bar = None  # made once the models loaded: a missing weight file's error stays one line
+    reporter = None  # made once the models loaded: a missing weight file's error stays one line
 
     def progress(stage, i, n, terms):
-        bar.set_postfix_str(f"{stage} loss {terms['total']:.3f}")
-        bar.update(1)
+        reporter(stage, i, n, terms)
 
     fitter, cam, full_cam, crop = build_fitter(inputs, config, body_spec, device, weights, skinning, progress)
     # pose_space='best' runs the body stage twice
-    bar = tqdm(total=fitter.total_iterations(), desc="fit", unit="it", disable=not show_progress, leave=False)
-    result = fitter.place() if place_only else fitter.run()
-    bar.close()
+    reporter = FitProgress(fitter.total_iterations(), enabled=show_progress)
+    try:
+        result = fitter.place() if place_only else fitter.run()
+    finally:
+        reporter.close()
     # report the camera of the full photo (the focal factor fitted, the principal point of the input)
     s = result.camera.fx / cam.fx
     result.camera = Camera(full_cam.fx * s, full_cam.fy * s, full_cam.cx, full_cam.cy, w, h)

@@ -1,9 +1,12 @@
 """The fit's pictures and scenes: loss.png (matplotlib), fit.glb / canonical.glb (trimesh), written
-from a hand-made FitResult (no fit is run)."""
+from a hand-made FitResult (no fit is run); the progress lines of `dig fit` and `dig batch` off a
+terminal."""
 from __future__ import annotations
 
+import io
 import json
 import math
+import re
 import struct
 
 import numpy as np
@@ -116,3 +119,58 @@ def test_fit_glb_holds_one_node_per_class_and_the_camera(tmp_path):
     canon = trimesh.load(out / "canonical.glb")
     assert set(canon.geometry) == {"upper"}
     assert len(canon.geometry["upper"].vertices) == obj_vertices(out / "upper_canonical.obj") == 9
+
+
+class FakeTTY(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def feed(reporter, runs):
+    """Calls the way Fitter.run makes them: ``runs`` = [(stage, n, iterations run)]."""
+    for stage, n, k in runs:
+        for i in range(k):
+            reporter(stage, i, n, {"total": 1.0 / (i + 1)})
+    reporter.close()
+
+
+# pose_space='best': the body stage twice, the second branch's garment probe cut short at 2 of 4
+RUNS = [("global", 3, 3), ("body", 4, 4), ("body", 4, 4), ("garments", 4, 2), ("garments", 4, 4)]
+
+
+def test_fit_progress_off_a_terminal_is_one_line_per_stage():
+    from fitting.fit_command import FitProgress
+
+    out = io.StringIO()
+    feed(FitProgress(17, stream=out), RUNS)
+    text = out.getvalue()
+    assert "\r" not in text
+    lines = text.splitlines()
+    assert [line.split(",")[0] for line in lines] == ["fit: global 3 iterations", "fit: body 4 iterations",
+                                                      "fit: body 4 iterations", "fit: garments 2 iterations",
+                                                      "fit: garments 4 iterations"]
+    assert re.fullmatch(r"fit: global 3 iterations, loss 0\.333, \d+\.\d s", lines[0])
+    quiet = io.StringIO()
+    feed(FitProgress(17, enabled=False, stream=quiet), RUNS)
+    assert quiet.getvalue() == ""
+
+
+def test_fit_progress_on_a_terminal_is_a_bar():
+    from fitting.fit_command import FitProgress
+
+    tty = FakeTTY()
+    feed(FitProgress(17, stream=tty), RUNS)
+    assert "\r" in tty.getvalue() and "iterations, loss" not in tty.getvalue()
+
+
+def test_batch_progress_off_a_terminal_is_one_line_per_item():
+    from fitting.batch import BatchProgress
+
+    out = io.StringIO()
+    bar = BatchProgress(3, stream=out)
+    for k, msg in enumerate(["a: ok, IoU body 0.900 (1.0 s)", "b: FAILED: no", "c: ok, IoU body 0.800 (2.0 s)"]):
+        bar.item(msg, k, 0)
+    bar.close()
+    assert "\r" not in out.getvalue()
+    assert out.getvalue().splitlines() == ["batch: [1/3] a: ok, IoU body 0.900 (1.0 s)", "batch: [2/3] b: FAILED: no",
+                                           "batch: [3/3] c: ok, IoU body 0.800 (2.0 s)"]
