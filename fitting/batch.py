@@ -13,6 +13,8 @@ Output DIR::
     DIR/logs/<item>.log  per-item log (inputs, result or traceback)
     DIR/summary.csv    item, status, IoU per class, seconds (rewritten after every item)
     DIR/failures.jsonl item, error line (failures of the latest run)
+    DIR/index.html     every item's overlay thumbnail (DIR/gallery/), IoU and seconds, worst first,
+                       and the failures' reasons (:mod:`fitting.gallery`; rewritten after every item)
     DIR/.lock          flock held by the running driver: one driver per DIR
 
 Who writes what: the driver reads each item's input files and sends their *bytes* to a
@@ -41,6 +43,7 @@ from pathlib import Path
 
 from dig_models.files import atomic_json, atomic_write
 from fitting.batch_jobs import FitJob, cores, exit_with_parent, failure, fit_payload
+from fitting.gallery import write_gallery, write_thumbnail
 from fitting.labels import DIG_CLASSES
 
 logger = logging.getLogger(__name__)
@@ -269,7 +272,7 @@ def read_marker(out: Path, name: str) -> dict | None:
 
 
 class BatchWriter:
-    """Commits results into DIR and keeps summary.csv / failures.jsonl current."""
+    """Commits results into DIR and keeps summary.csv / failures.jsonl / index.html current."""
 
     def __init__(self, out: Path, items: list[BatchItem]):
         self.out, self.items = out, items
@@ -305,6 +308,11 @@ class BatchWriter:
                 shutil.move(str(dest), str(self.partial / f"{name}.stale.{uuid.uuid4().hex[:8]}"))
             os.replace(tmp, dest)  # the commit: one folder rename (a file write would use dig_models.files)
             self.failures.pop(name, None)
+            if "overlay.png" in res["files"]:
+                try:
+                    write_thumbnail(self.out, name, res["files"]["overlay.png"])
+                except ValueError as e:
+                    logger.warning("%s: no gallery thumbnail (%s)", name, e)
         else:
             self.failures[name] = res["error"]
         self.rows[name] = {"status": res["status"], "iou": res["iou"], "seconds": res["seconds"]}
@@ -321,6 +329,9 @@ class BatchWriter:
         atomic_write(self.out / "summary.csv", buf.getvalue())
         lines = "".join(json.dumps({"item": n, "error": e}) + "\n" for n, e in self.failures.items())
         atomic_write(self.out / "failures.jsonl", lines)
+        rows = [{"item": it.name, "error": self.failures.get(it.name),
+                 **self.rows.get(it.name, {"status": "pending", "iou": {}, "seconds": None})} for it in self.items]
+        write_gallery(self.out, rows, DIG_CLASSES)
 
     def close(self) -> None:
         shutil.rmtree(self.partial, ignore_errors=True)

@@ -35,7 +35,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
                 "fitting.limbs", "fitting.smplicit_fit", "fitting.fit", "fitting.plots", "fitting.gltf", "fitting.report", "fitting.fit_command",
                 "fitting.synthetic"),
     "evaluation": ("dig_models.eval_models", "fitting.eval_synthetic", "fitting.eval_real", "fitting.batch_jobs",
-                   "fitting.batch_ray", "fitting.batch"),
+                   "fitting.batch_ray", "fitting.gallery", "fitting.batch"),
     "cli": ("fitting.cli", "fitting.doctor", "fitting.eval_commands", "fitting.example_command", "dig_models.commands",
             "dig_models.eval_commands", "dig_models.model_card", "data.commands", "data.preprocess_commands"),
 }

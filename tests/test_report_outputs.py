@@ -174,3 +174,31 @@ def test_batch_progress_off_a_terminal_is_one_line_per_item():
     assert "\r" not in out.getvalue()
     assert out.getvalue().splitlines() == ["batch: [1/3] a: ok, IoU body 0.900 (1.0 s)", "batch: [2/3] b: FAILED: no",
                                            "batch: [3/3] c: ok, IoU body 0.800 (2.0 s)"]
+
+
+def test_batch_gallery_worst_first_with_failures(tmp_path):
+    import cv2
+
+    from fitting.gallery import THUMB_PX, write_gallery
+
+    out = tmp_path / "batch"
+    for name, v in (("good", 200), ("bad", 50), ("no pic", 0)):
+        (out / name).mkdir(parents=True)
+    for name, v in (("good", 200), ("bad", 50)):
+        cv2.imwrite(str(out / name / "overlay.png"), np.full((600, 400, 3), v, np.uint8))
+    rows = [{"item": "good", "status": "ok", "iou": {"body": 0.9, "upper": 0.8}, "seconds": 12.5},
+            {"item": "broken<1>", "status": "failed", "iou": {}, "seconds": 0.0, "error": "seg.png: label map not found"},
+            {"item": "bad", "status": "ok", "iou": {"body": 0.4, "upper": 0.2}, "seconds": 30.0},
+            {"item": "no pic", "status": "ok", "iou": {"body": 0.95}, "seconds": 1.0},
+            {"item": "later", "status": "pending", "iou": {}, "seconds": None}]
+    write_gallery(out, rows)
+    page = (out / "index.html").read_text()
+    assert page.index(">bad<") < page.index(">good<") < page.index(">no pic<")  # lowest mean IoU first
+    assert "broken&lt;1&gt;" in page and "seg.png: label map not found" in page and "later" in page
+    assert "mean IoU 0.300" in page and "body 0.400 upper 0.200" in page and "30.0 s" in page
+    assert "<script" not in page and "http" not in page  # opens from disk, nothing fetched
+    assert 'src="gallery/bad.jpg"' in page and 'href="no%20pic/overlay.png"' not in page
+    thumb = cv2.imread(str(out / "gallery" / "bad.jpg"))
+    assert thumb.shape[:2] == (THUMB_PX, round(400 * THUMB_PX / 600))
+    assert not (out / "gallery" / "no pic.jpg").exists() and "no overlay" in page
+    assert not list(out.glob(".*tmp*"))  # written atomically, no leftovers
