@@ -17,16 +17,28 @@ TRAIN_MODULES: tuple[str, ...] = (
 
 # old spellings (argv words) → new, kept for one release (:func:`fitting.cli.resolve_alias`)
 ALIASES = {("train", "blend"): ("train", "weights"), ("train", "deform"): ("train", "displacement")}
+# old flag spellings of the trainers → new (the old one still parses, hidden from --help)
+FLAG_ALIASES = {"--blend": "--weights-file"}
 
 
 def current_spelling(command: str) -> str:
-    """A recorded ``dig train ...`` command line in today's spelling (``dig train blend`` →
-    ``dig train weights``); the two spellings run the same trainer."""
+    """A recorded ``dig train ...`` command line in today's spelling: the trainer's name
+    (``dig train blend`` → ``dig train weights``) and its flags (``--blend FILE`` →
+    ``--weights-file FILE``); both spellings run the same trainer. Paths are left as recorded
+    (``runs/blend_upper/...`` names the folder that run wrote)."""
     for old, new in ALIASES.items():
         prefix = " ".join(("dig", *old))
         if command == prefix or command.startswith(prefix + " "):
-            return " ".join(("dig", *new)) + command[len(prefix):]
-    return command
+            command = " ".join(("dig", *new)) + command[len(prefix):]
+            break
+    if not command.startswith("dig train "):
+        return command
+    words = command.split(" ")
+    for i, w in enumerate(words):
+        for flag, now in FLAG_ALIASES.items():
+            if w == flag or w.startswith(flag + "="):
+                words[i] = now + w[len(flag):]
+    return " ".join(words)
 
 
 def register(sub) -> None:

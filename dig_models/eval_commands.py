@@ -23,9 +23,9 @@ def register_eval(esub) -> None:
     m.add_argument("--tables", default="all",
                    help="comma-separated subset of recon, deform_easy, deform_hard, deform_sdf, order (default all); "
                         "with --out, the other tables of an existing eval_models.json there are kept")
-    m.add_argument("--order-ablation", default="{runs}/deform_{cls}_ablation/{cls}_skinning.safetensors",
+    m.add_argument("--order-ablation", default="{runs}/displacement_{cls}_ablation/{cls}_skinning.safetensors",
                    help="skinning file trained without L_order, {cls} and {runs} filled in "
-                        "(default {runs}/deform_{cls}_ablation/{cls}_skinning.safetensors)")
+                        "(default {runs}/displacement_{cls}_ablation/{cls}_skinning.safetensors)")
     m.add_argument("--order-reference", default=None,
                    help="skinning file trained alike but with L_order, to compare the ablation with "
                         "({cls} and {runs} filled in; default: the weights evaluated)")

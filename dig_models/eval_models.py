@@ -24,7 +24,7 @@ winding-number inside test of IR, out through body faces not buried in another b
 which is what ``dig fit`` applies to the meshes it writes. The "ours" rows are M_G alone.
 
 Weights: the shipped (or ``--weights``) ``{class}_sdf`` / ``{class}_skinning`` files, ablation
-files from the run folders of ``dig train`` (``runs/sdf_CLASS_VARIANT``, ``runs/deform_CLASS_ablation``).
+files from the run folders of ``dig train`` (``runs/sdf_CLASS_VARIANT``, ``runs/displacement_CLASS_ablation``).
 """
 from __future__ import annotations
 
@@ -285,7 +285,7 @@ def markdown(results: dict) -> str:
 
 
 TABLES = ("recon", "deform_easy", "deform_hard", "deform_sdf", "order")
-ORDER_ABLATION = "{runs}/deform_{cls}_ablation/{cls}_skinning.safetensors"
+ORDER_ABLATION = "{runs}/displacement_{cls}_ablation/{cls}_skinning.safetensors"
 
 
 def evaluate(data_dir: Path, weights: Path, runs: Path, classes: list[str], body, resolution: int = 129,
@@ -297,7 +297,7 @@ def evaluate(data_dir: Path, weights: Path, runs: Path, classes: list[str], body
     with L_order, ``{cls}`` and ``{runs}`` filled in; reference None: the weights evaluated. A fair
     ablation compares two single networks trained alike but for λ_order, not a network with the
     shipped ensemble."""
-    from dig_models.garment_model import load_skinning
+    from dig_models.garment_model import load_skinning, training_record
     from dig_models.train_sdf import train_sequences
 
     t0 = time.time()
@@ -337,7 +337,7 @@ def evaluate(data_dir: Path, weights: Path, runs: Path, classes: list[str], body
         if "order" in tables and abl.is_file() and ref.is_file() and easy:
             no_order, meta = load_skinning(abl)
             with_order, ref_meta = (ours, None) if ref == sk_path else load_skinning(ref)
-            lam = [(m or {}).get("training", {}).get("deform", {}).get("train_config", {}).get("lambda_order")
+            lam = [training_record(m, "displacement").get("train_config", {}).get("lambda_order")
                    for m in (meta, ref_meta)]
             t = deform_table(cls, easy, "easy", {f"w/o L_order (λ={lam[0]})": no_order,
                                                  "w/ L_order" + (f" (λ={lam[1]})" if lam[1] is not None else ""):

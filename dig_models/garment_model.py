@@ -94,6 +94,21 @@ def save_skinning(path: str | Path, model: GarmentSkinning, garment_class: str, 
     _save(Path(path), dict(model.state_dict()), meta, half)
 
 
+# the stages of a skinning file's ``training`` record: stage → its keys (the first is the one written)
+TRAINING_STAGES = {"weights": ("weights", "blend"), "displacement": ("displacement", "deform")}
+
+
+def training_record(meta: dict, stage: str) -> dict:
+    """The ``training`` record of one stage of a skinning file's metadata: ``weights`` (w(x),
+    ``dig train weights``) or ``displacement`` (Δx_θ, ``dig train displacement``), under any of
+    the stage's keys in :data:`TRAINING_STAGES`; {} when the file has none."""
+    training = (meta or {}).get("training") or {}
+    for key in TRAINING_STAGES[stage]:
+        if isinstance(training.get(key), dict):
+            return training[key]
+    return {}
+
+
 def load_sdf(path: str | Path) -> tuple[GarmentSDF, torch.Tensor, dict]:
     """(model, latents (G, D), metadata) from an SDF weights file."""
     tensors, meta = _load(Path(path), "garment SDF", "train them with `dig train sdf --garment CLASS`")

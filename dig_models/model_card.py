@@ -1,7 +1,7 @@
 """Write the garment models' MODEL_CARD.md from what the training runs and `dig eval models` recorded.
 
     python -m dig_models.model_card --data datasets/dig_default --eval EVAL_DIR \
-        --runs runs/sdf_upper_full runs/blend_upper runs/deform_upper ... [--from-weights] [--notes TEXT] [--out DIR/MODEL_CARD.md]
+        --runs runs/sdf_upper_full runs/weights_upper runs/displacement_upper ... [--from-weights] [--notes TEXT] [--out DIR/MODEL_CARD.md]
 
 EVAL_DIR holds the ``eval_models.json`` that ``dig eval models --out EVAL_DIR`` writes; the run
 folders are the ones ``dig train`` creates (``runs/<stage>_<class>...`` by default).
@@ -79,6 +79,8 @@ def weight_lines(weights: Path) -> list[str]:
 
     from safetensors import safe_open
 
+    from dig_models.garment_model import training_record
+
     lines = []
     for f in sorted(weights.glob("*.safetensors")):
         with safe_open(str(f), "pt") as st:
@@ -87,9 +89,10 @@ def weight_lines(weights: Path) -> list[str]:
         if meta.get("kind") == "sdf" and "command" in t:
             lines.append(_summary_line(t, f.name))
             continue
-        for stage in ("blend", "deform"):
-            if isinstance(t.get(stage), dict) and "command" in t[stage]:
-                lines.append(_summary_line(t[stage], f.name + (" (its w(x))" if stage == "blend" else "")))
+        for stage, what in (("weights", " (its w(x))"), ("displacement", "")):
+            record = training_record(meta, stage)
+            if "command" in record:
+                lines.append(_summary_line(record, f.name + what))
         members = t.get("ensemble") or []
         for k, m in enumerate(members):
             lines.append(_summary_line(m, f"{f.name} (Δx_θ member {k + 1} of {len(members)})"))
@@ -115,9 +118,9 @@ def build(data_dir: Path, eval_dir: Path, runs: list[Path], weights: Path = SHIP
               "and `dig data preprocess` (256³, ε = 10 mm, μ = 2 mm, N = 1000); "
               f"{totals['seconds_per_frame']:.2f} s per simulated frame on average; dropped frames "
               f"{totals['dropped']}.", ""] + table
-    lines += ["", "Deform training uses the first 90 % of each train sequence's frames; TEST EASY is the last "
-              "10 % (`data.make.easy_split_frames`), TEST HARD the `test_hard` sequences (unseen garments and "
-              "motions)."]
+    lines += ["", "Δx_θ training (`dig train displacement`) uses the first 90 % of each train sequence's frames; "
+              "TEST EASY is the last 10 % (`data.make.easy_split_frames`), TEST HARD the `test_hard` sequences "
+              "(unseen garments and motions)."]
     lines += ["", "## How they were trained (exact commands)", ""]
     listed = [ln for ln in (run_line(r) for r in runs) if ln]
     if from_weights:  # the shipped files first, then the other runs (ablations)

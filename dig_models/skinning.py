@@ -7,7 +7,7 @@ x is a point of the canonical space (mean body, canonical pose; body world frame
 metres). w(x) ∈ R^{N_B} is a softmax MLP over the body's vertices (:class:`SkinningWeightField`),
 trained with KL to w̄(x) (Eq. 8–9); Δx_θ is the pose displacement of Bertiche et al.
 (:class:`PoseDisplacement`): a pose encoder gives an embedding e(θ), a point MLP gives
-blend matrices M(x), and Δx_θ(x) = M(x) e(θ).
+pose matrices M(x), and Δx_θ(x) = M(x) e(θ).
 """
 from __future__ import annotations
 
@@ -49,7 +49,7 @@ class SkinningConfig:
         weight_freqs: positional-encoding frequencies of w(x)'s input. (Default: 4)
         pose_embedding: size of e(θ). (Default: 32)
         pose_width / pose_depth: both Δx_θ MLPs. (Default: 256 / 3)
-        pose_freqs: positional-encoding frequencies of the blend-matrix MLP. (Default: 6)
+        pose_freqs: positional-encoding frequencies of the pose-matrix MLP. (Default: 6)
         encoder_depth: hidden layers of the pose encoder, −1: ``pose_depth``; 0 makes e(θ)
             linear in the joints' 6D rotations, so Δx_θ is bilinear in M(x) and the rotations,
             like SMPL's pose-corrective blend shapes. (Default: −1)
@@ -115,6 +115,7 @@ class PoseDisplacement(nn.Module):
         self.register_buffer("joint_index", torch.tensor(joints or range(1, config.num_pose_joints + 1),
                                                          dtype=torch.long), persistent=False)
         self.encoder = mlp(6 * len(self.joint_index), config.pose_width, depth, e)
+        # the point MLP of M(x); the name ``blend`` is in the state-dict keys of the saved files
         self.blend = mlp(3 + 6 * config.pose_freqs, config.pose_width, config.pose_depth, 3 * e)
         # start from zero displacement: the draping then equals skinning alone
         nn.init.zeros_(self.blend[-1].weight)
@@ -126,21 +127,21 @@ class PoseDisplacement(nn.Module):
         feat = rotmat_to_6d(rot) - rotmat_to_6d(torch.eye(3, dtype=rot.dtype, device=rot.device))
         return self.encoder(feat.flatten(1))
 
-    def blend_matrices(self, x: torch.Tensor) -> torch.Tensor:
-        """(..., 3) canonical points → (..., 3, E)."""
+    def pose_matrices(self, x: torch.Tensor) -> torch.Tensor:
+        """(..., 3) canonical points → (..., 3, E) pose matrices M(x)."""
         m = self.blend(positional_encoding(x, self.config.pose_freqs))
         return m.reshape(*x.shape[:-1], 3, self.config.pose_embedding)
 
     def forward(self, x: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
         """x (B or 1, N, 3), pose (B, J, ·) → (B, N, 3)."""
-        return torch.einsum("bnke,be->bnk", self.blend_matrices(x).expand(pose.shape[0], -1, -1, -1), self.embed(pose))
+        return torch.einsum("bnke,be->bnk", self.pose_matrices(x).expand(pose.shape[0], -1, -1, -1), self.embed(pose))
 
 
 class PoseDisplacementEnsemble(nn.Module):
     """Δx_θ(x) = (1/K) Σ_k M_k(x) e_k(θ): the mean of K :class:`PoseDisplacement` networks
     trained alike (on different data or seeds).
 
-    It exposes the single network's interface: ``blend_matrices`` concatenates the members'
+    It exposes the single network's interface: ``pose_matrices`` concatenates the members'
     M_k(x) along the embedding axis and ``embed`` their e_k(θ)/K, so M(x) e(θ) is the mean,
     and draping, caching and fitting use it unchanged. Why: on unseen garments and motions (TEST
     HARD) the shipped pair's mean draped with ED 38.8 / 26.3 mm (upper / lower) where each alone
@@ -158,9 +159,9 @@ class PoseDisplacementEnsemble(nn.Module):
         """(B, J, ·) pose → (B, K·E): the members' embeddings, each divided by K."""
         return torch.cat([m.embed(pose) for m in self.members], dim=-1) / len(self.members)
 
-    def blend_matrices(self, x: torch.Tensor) -> torch.Tensor:
+    def pose_matrices(self, x: torch.Tensor) -> torch.Tensor:
         """(..., 3) canonical points → (..., 3, K·E)."""
-        return torch.cat([m.blend_matrices(x) for m in self.members], dim=-1)
+        return torch.cat([m.pose_matrices(x) for m in self.members], dim=-1)
 
     forward = PoseDisplacement.forward
 
@@ -222,7 +223,7 @@ class GarmentSkinning(nn.Module):
                 v, idx = w.topk(min(top_k, w.shape[-1]), dim=-1)
                 ti.append(idx)
                 tw.append(v / v.sum(-1, keepdim=True))
-            pm = self.pose_displacement.blend_matrices(x[None]) if self.pose_displacement is not None else None
+            pm = self.pose_displacement.pose_matrices(x[None]) if self.pose_displacement is not None else None
         return DrapeInputs(x[None], torch.cat(sw), torch.cat(ti), torch.cat(tw), pm)
 
     def forward(self, body: BodyModel, inputs: DrapeInputs, betas: torch.Tensor, pose: torch.Tensor,

@@ -1,9 +1,9 @@
-"""Training of the garment skinning model (paper Sec. 3.2–3.3): ``dig train blend`` and ``dig train deform``.
+"""Training of the garment skinning model M_G (paper Sec. 3.2–3.3): ``dig train weights`` and ``dig train displacement``.
 
-1. **blend** — the weight field w(x) (a softmax over the body's N_B vertices) with
+1. **weights** — the weight field w(x) (a softmax over the body's N_B vertices) with
    KL(w̄ ‖ w) (:func:`dig_models.losses.skinning_kl`) to the sparse targets of every train
    sequence's ``skin_targets.npz`` (template vertices, points on M_clean and near it).
-2. **deform** — the pose displacement Δx_θ, w(x) frozen, on the TRAIN frames of the train
+2. **displacement** — the pose displacement Δx_θ = M(x) e(θ), w(x) frozen, on the TRAIN frames of the train
    sequences (TEST EASY, the last 10 %, is held out: :func:`data.formats.easy_split_frames`):
 
        λ_deform L_deform + λ_interp L_interp + λ_order L_order,   λ = 1, 10, 0.01   (Eq. 11; the paper's λ_interp is 0.1)
@@ -26,6 +26,7 @@ and resume with ``--resume``.
 """
 from __future__ import annotations
 
+import argparse
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -39,7 +40,7 @@ from dig_models.training import TrainLoop, seed_everything
 
 
 @dataclass(frozen=True)
-class BlendTrainConfig:
+class WeightsTrainConfig:
     """Args:
         garment_class: ``'upper'`` or ``'lower'``.
         weight_width / weight_depth / weight_freqs: the w(x) MLP. (Default: 128 / 4 / 4; the
@@ -63,7 +64,7 @@ class BlendTrainConfig:
 
 
 @dataclass(frozen=True)
-class DeformTrainConfig:
+class DisplacementTrainConfig:
     """Args:
         garment_class: ``'upper'`` or ``'lower'``.
         pose_embedding / pose_width / pose_depth / pose_freqs / encoder_depth: the Δx_θ MLPs
@@ -91,7 +92,7 @@ class DeformTrainConfig:
             and ED 80 → 76 mm from 1 to 10)
         epsilon_sdf: ε_SDF of L_interp, metres. (Default: 0.003)
         order_min_gap: pairs whose canonical body SDFs differ by more than this (m). (Default: 0.004)
-        lr: Adam. (Default: 1e-3); seed; checkpoint_seconds; max_garments: as :class:`BlendTrainConfig`.
+        lr: Adam. (Default: 1e-3); seed; checkpoint_seconds; max_garments: as :class:`WeightsTrainConfig`.
     """
 
     garment_class: str
@@ -187,21 +188,22 @@ def encoder_joint_indices(body, garment_class: str, which: str) -> tuple[int, ..
                      f"({', '.join(GARMENT_JOINTS)}); train with --encoder-joints all")
 
 
-def _skinning_config(body, blend: BlendTrainConfig, deform: DeformTrainConfig | None = None):
+def _skinning_config(body, weights: WeightsTrainConfig, displacement: DisplacementTrainConfig | None = None):
     from dig_models.skinning import SkinningConfig
 
-    kw = {} if deform is None else {"pose_embedding": deform.pose_embedding, "pose_width": deform.pose_width,
-                                    "pose_depth": deform.pose_depth, "pose_freqs": deform.pose_freqs,
-                                    "encoder_depth": deform.encoder_depth,
-                                    "encoder_joints": encoder_joint_indices(body, deform.garment_class, deform.encoder_joints)}
+    d = displacement
+    kw = {} if d is None else {"pose_embedding": d.pose_embedding, "pose_width": d.pose_width,
+                               "pose_depth": d.pose_depth, "pose_freqs": d.pose_freqs,
+                               "encoder_depth": d.encoder_depth,
+                               "encoder_joints": encoder_joint_indices(body, d.garment_class, d.encoder_joints)}
     return SkinningConfig(num_body_vertices=body.num_vertices, num_pose_joints=body.num_joints - 1,
-                          weight_width=blend.weight_width, weight_depth=blend.weight_depth,
-                          weight_freqs=blend.weight_freqs, **kw)
+                          weight_width=weights.weight_width, weight_depth=weights.weight_depth,
+                          weight_freqs=weights.weight_freqs, **kw)
 
 
-# ---------------------------------------------------------------------- blend
-def train_blend(cfg: BlendTrainConfig, data_dir, run_dir, out, body, resume: bool = False, progress: bool = True,
-                command: str = "", stop_at: int | None = None, time_limit: float | None = None) -> dict:
+# ---------------------------------------------------------------------- weights w(x)
+def train_weights(cfg: WeightsTrainConfig, data_dir, run_dir, out, body, resume: bool = False, progress: bool = True,
+                  command: str = "", stop_at: int | None = None, time_limit: float | None = None) -> dict:
     """Train w(x) with KL to w̄(x); write a skinning file without Δx_θ to ``out``."""
     import torch
     from dig_models.garment_model import save_skinning
@@ -223,7 +225,7 @@ def train_blend(cfg: BlendTrainConfig, data_dir, run_dir, out, body, resume: boo
     model = GarmentSkinning(_skinning_config(body, cfg), with_pose_displacement=False)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = _schedule(opt, cfg.steps)
-    tr = _loop(Path(run_dir), ids, cfg, {"model": model}, opt, sched, resume, f"blend {cfg.garment_class}", progress,
+    tr = _loop(Path(run_dir), ids, cfg, {"model": model}, opt, sched, resume, f"weights {cfg.garment_class}", progress,
                stop_at, time_limit)
 
     def step(loop) -> dict:
@@ -233,18 +235,28 @@ def train_blend(cfg: BlendTrainConfig, data_dir, run_dir, out, body, resume: boo
         return {"loss": kl}
 
     tr.run(step)
-    summary = {"stage": "blend", "garments": len(ids), "points": int(len(pts)), "steps": tr.step, "complete": tr.complete,
+    summary = {"stage": "weights", "garments": len(ids), "points": int(len(pts)), "steps": tr.step, "complete": tr.complete,
                "seconds": round(tr.elapsed, 1), "final": tr.terms, "train_config": asdict(cfg), "command": command,
                "data": str(data_dir), "body": body.name}
-    save_skinning(out, model, cfg.garment_class, extra={"training": {"blend": summary}})
+    save_skinning(out, model, cfg.garment_class, extra={"training": {"weights": summary}})
     (Path(run_dir) / "summary.json").write_text(json.dumps({**summary, "out": str(out)}, indent=1))
     return {**summary, "out": str(out)}
 
 
-# ---------------------------------------------------------------------- deform
+def _weights_training(meta: dict) -> dict:
+    """The ``training`` record a skinning file built on this file's w(x) carries over: all of it
+    but the Δx_θ stage, the w(x) stage under ``weights``."""
+    from dig_models.garment_model import TRAINING_STAGES, training_record
+
+    stages = {*TRAINING_STAGES["weights"], *TRAINING_STAGES["displacement"]}
+    w = training_record(meta, "weights")
+    return {**({"weights": w} if w else {}), **{k: v for k, v in meta.get("training", {}).items() if k not in stages}}
+
+
+# ---------------------------------------------------------------------- displacement Δx_θ
 @dataclass
 class _SeqData:
-    """One train sequence, ready for deform steps (tensors, canonical metres)."""
+    """One train sequence, ready for displacement steps (tensors, canonical metres)."""
 
     x: torch.Tensor            # (N, 3) template vertices
     targets: torch.Tensor      # (T, N, 3) recorded vertices of the TRAIN frames
@@ -260,7 +272,7 @@ class _SeqData:
 
 
 @no_grad
-def prepare_sequence(seq: dict, model, body, canonical_query, cfg: DeformTrainConfig, split_train: bool = True) -> _SeqData:
+def prepare_sequence(seq: dict, model, body, canonical_query, cfg: DisplacementTrainConfig, split_train: bool = True) -> _SeqData:
     """Load one sequence and precompute its canonical-point quantities with the frozen w(x)."""
     import torch
     from scipy.spatial import cKDTree
@@ -274,7 +286,7 @@ def prepare_sequence(seq: dict, model, body, canonical_query, cfg: DeformTrainCo
     keep = slice(0, easy_split_frames(t).start) if split_train else slice(0, t)
     betas = np.asarray(fr["betas"], np.float32)
     if np.abs(betas - betas[0]).max() > 1e-6:
-        raise ValueError(f"{seq['path'] / 'frames.npz'}: betas vary across frames; deform training needs one "
+        raise ValueError(f"{seq['path'] / 'frames.npz'}: betas vary across frames; displacement training needs one "
                          "body shape per sequence")
     tg = load_skin_targets(seq)
     shell = tg["points"][tg["n_template"]:]
@@ -298,14 +310,14 @@ def prepare_sequence(seq: dict, model, body, canonical_query, cfg: DeformTrainCo
                     pairs=torch.from_numpy(pairs))
 
 
-def _prepared_sequences(run_dir: Path, seqs: list[dict], model, body, canonical_query, cfg: DeformTrainConfig,
-                        blend_path, progress: bool) -> list[_SeqData]:
+def _prepared_sequences(run_dir: Path, seqs: list[dict], model, body, canonical_query, cfg: DisplacementTrainConfig,
+                        weights_file, progress: bool) -> list[_SeqData]:
     """:func:`prepare_sequence` of every sequence, cached per sequence in ``run_dir/prepared.pt``.
 
-    The w(x) pass over each sequence's template and shell points is the slow part of a deform
+    The w(x) pass over each sequence's template and shell points is the slow part of a displacement
     run's start (4.3 min for 72 garments on a 2-core CPU shared by four jobs, with
     :meth:`GarmentSkinning.prepare` flushing denormals); a resumed run loads it instead.
-    A sequence's entry is reused when the blend file, the settings that shape it and the
+    A sequence's entry is reused when the w(x) file, the settings that shape it and the
     sequence's files are unchanged, so a run on a grown dataset prepares only the new sequences
     (copy another run's ``prepared.pt`` into the new run folder). The cache is rewritten
     atomically whenever something was recomputed."""
@@ -318,7 +330,7 @@ def _prepared_sequences(run_dir: Path, seqs: list[dict], model, body, canonical_
         st = path.stat()
         return [path.name, st.st_size, st.st_mtime_ns]
 
-    key = {"format": 2, "blend": hashlib.sha256(Path(blend_path).read_bytes()).hexdigest(),
+    key = {"format": 2, "weights_file": hashlib.sha256(Path(weights_file).read_bytes()).hexdigest(),
            "order_min_gap": cfg.order_min_gap, "seed": cfg.seed, "body": body.name}
     stamps = {s["id"]: [s["id"], *(stamp(Path(s["path"]) / f) for f in ("frames.npz", "skin_targets.npz"))]
               for s in seqs}
@@ -331,6 +343,8 @@ def _prepared_sequences(run_dir: Path, seqs: list[dict], model, body, canonical_
             cached = None
         if isinstance(cached, dict) and isinstance(cached.get("key"), dict):
             ck = dict(cached["key"])
+            if "blend" in ck:  # a key that names the w(x) file's hash "blend"
+                ck["weights_file"] = ck.pop("blend")
             if ck.get("format") == 1:  # the older cache: one list for all sequences
                 known = {st[0]: (st, d) for st, d in zip(ck.pop("sequences", []), cached["data"])}
                 ck["format"] = 2
@@ -347,8 +361,8 @@ def _prepared_sequences(run_dir: Path, seqs: list[dict], model, body, canonical_
     return [_SeqData(**entries[s["id"]][1]) for s in seqs]
 
 
-def deform_step_loss(model, body, posed_query, sd: _SeqData, frames: torch.Tensor, cfg: DeformTrainConfig,
-                     rng: np.random.Generator) -> dict[str, torch.Tensor]:
+def displacement_step_loss(model, body, posed_query, sd: _SeqData, frames: torch.Tensor,
+                           cfg: DisplacementTrainConfig, rng: np.random.Generator) -> dict[str, torch.Tensor]:
     """The loss of Eq. 11 on some frames of one sequence."""
     import torch
     from dig_models.body.lbs import linear_blend_skinning
@@ -371,7 +385,7 @@ def deform_step_loss(model, body, posed_query, sd: _SeqData, frames: torch.Tenso
     pose_in = sd.pose[frames]
     if cfg.pose_noise > 0:
         pose_in = pose_in + cfg.pose_noise * torch.from_numpy(rng.standard_normal(pose_in.shape).astype(np.float32))
-    dx = torch.einsum("nke,be->bnk", pd.blend_matrices(xall), pd.embed(pose_in))              # (B, M, 3)
+    dx = torch.einsum("nke,be->bnk", pd.pose_matrices(xall), pd.embed(pose_in))              # (B, M, 3)
     posed = linear_blend_skinning(xall[None] + sd.dx_beta[gi][None] + dx, sd.skin_w[gi], bo.transforms)
     p_t, p_off, p_c, p_i, p_o, p_n = torch.split(posed, sizes, dim=1)
     d_t, d_off, d_c, *_ = torch.split(dx, sizes, dim=1)
@@ -390,10 +404,10 @@ def deform_step_loss(model, body, posed_query, sd: _SeqData, frames: torch.Tenso
             "interp": li.detach(), "order": lo.detach()}
 
 
-def train_deform(cfg: DeformTrainConfig, data_dir, run_dir, out, blend_path, body, resume: bool = False,
-                 progress: bool = True, command: str = "", stop_at: int | None = None,
-                 time_limit: float | None = None) -> dict:
-    """Train Δx_θ with w(x) from ``blend_path`` frozen; write the full skinning file to ``out``."""
+def train_displacement(cfg: DisplacementTrainConfig, data_dir, run_dir, out, weights_file, body,
+                       resume: bool = False, progress: bool = True, command: str = "", stop_at: int | None = None,
+                       time_limit: float | None = None) -> dict:
+    """Train Δx_θ with w(x) from ``weights_file`` frozen; write the full skinning file to ``out``."""
     import torch
 
     from dig_models.geometry.mesh_queries import MeshQuery
@@ -401,41 +415,41 @@ def train_deform(cfg: DeformTrainConfig, data_dir, run_dir, out, blend_path, bod
     from dig_models.skinning import GarmentSkinning
 
     _check_class(cfg.garment_class)
-    blend, blend_meta = load_skinning(blend_path)
-    if blend_meta.get("garment_class") != cfg.garment_class:
-        raise ValueError(f"{blend_path}: a {blend_meta.get('garment_class')!r} weight field, not {cfg.garment_class!r}")
-    bc = blend.config
-    bcfg = BlendTrainConfig(cfg.garment_class, bc.weight_width, bc.weight_depth, bc.weight_freqs)
+    weights, weights_meta = load_skinning(weights_file)
+    if weights_meta.get("garment_class") != cfg.garment_class:
+        raise ValueError(f"{weights_file}: a {weights_meta.get('garment_class')!r} weight field, not {cfg.garment_class!r}")
+    wc = weights.config
+    wcfg = WeightsTrainConfig(cfg.garment_class, wc.weight_width, wc.weight_depth, wc.weight_freqs)
     seqs = _first_garments(train_sequences(data_dir, cfg.garment_class, need=("skin_targets.npz", "preprocess.json")),
                            cfg.max_garments)
     ids = [s["id"] for s in seqs]
     seed_everything(cfg.seed)
-    model = GarmentSkinning(_skinning_config(body, bcfg, cfg), with_pose_displacement=True)
-    model.weight_field.load_state_dict(blend.weight_field.state_dict())
+    model = GarmentSkinning(_skinning_config(body, wcfg, cfg), with_pose_displacement=True)
+    model.weight_field.load_state_dict(weights.weight_field.state_dict())
     model.weight_field.requires_grad_(False)
     with torch.no_grad():
         canon = body(torch.zeros(1, body.num_betas))
     canonical_query = MeshQuery(canon.canonical_vertices[0].numpy(), body.faces.numpy())
     posed_query = MeshQuery(canon.canonical_vertices[0].numpy(), body.faces.numpy())
-    data = _prepared_sequences(Path(run_dir), seqs, model, body, canonical_query, cfg, blend_path, progress)
+    data = _prepared_sequences(Path(run_dir), seqs, model, body, canonical_query, cfg, weights_file, progress)
     opt = torch.optim.Adam(model.pose_displacement.parameters(), lr=cfg.lr)
     sched = _schedule(opt, cfg.steps)
     tr = _loop(Path(run_dir), ids, cfg, {"pose_displacement": model.pose_displacement}, opt, sched, resume,
-                  f"deform {cfg.garment_class}", progress, stop_at, time_limit)
+                  f"displacement {cfg.garment_class}", progress, stop_at, time_limit)
 
     def step(loop) -> dict:
         sd = data[int(loop.rng.integers(len(data)))]
         frames = torch.from_numpy(loop.rng.choice(len(sd.targets), size=min(cfg.frames_per_step, len(sd.targets)),
                                                   replace=False))
-        terms = deform_step_loss(model, body, posed_query, sd, frames, cfg, loop.rng)
+        terms = displacement_step_loss(model, body, posed_query, sd, frames, cfg, loop.rng)
         loop.optimise(terms["loss"])
         return terms
 
     tr.run(step)
-    summary = {"stage": "deform", "garments": len(ids), "train_frames": int(sum(len(d.targets) for d in data)),
+    summary = {"stage": "displacement", "garments": len(ids), "train_frames": int(sum(len(d.targets) for d in data)),
                "steps": tr.step, "complete": tr.complete, "seconds": round(tr.elapsed, 1), "final": tr.terms, "train_config": asdict(cfg),
-               "command": command, "data": str(data_dir), "blend": str(blend_path), "body": body.name}
-    training = {**blend_meta.get("training", {}), "deform": summary}
+               "command": command, "data": str(data_dir), "weights_file": str(weights_file), "body": body.name}
+    training = {**_weights_training(weights_meta), "displacement": summary}
     save_skinning(out, model, cfg.garment_class, extra={"training": training})
     (Path(run_dir) / "summary.json").write_text(json.dumps({**summary, "out": str(out)}, indent=1))
     return {**summary, "out": str(out)}
@@ -444,16 +458,16 @@ def train_deform(cfg: DeformTrainConfig, data_dir, run_dir, out, blend_path, bod
 # ---------------------------------------------------------------------- CLI
 def register_train(tsub) -> None:
     """``dig train weights`` (w(x)), ``dig train displacement`` (Δx_θ) and ``dig train ensemble``."""
-    for name, run_dir, helptext in (
-            ("weights", "blend", "skinning weight field w(x) of one class (KL to w̄, paper Eq. 9)"),
-            ("displacement", "deform", "pose displacement Δx_θ of one class (L_deform + L_interp + L_order)")):
+    for name, helptext in (
+            ("weights", "skinning weight field w(x) of one class (KL to w̄, paper Eq. 9)"),
+            ("displacement", "pose displacement Δx_θ of one class (L_deform + L_interp + L_order)")):
         p = tsub.add_parser(name, help=helptext)
         p.add_argument("--garment", required=True, choices=("upper", "lower"))
         p.add_argument("--data", default=str(DEFAULT_DATA), help=f"preprocessed dataset (default {DEFAULT_DATA})")
         p.add_argument("--out", default=None,
-                       help="weights file (default RUN_DIR/CLASS_skinning.safetensors; the shipped weights are "
+                       help="skinning file to write (default RUN_DIR/CLASS_skinning.safetensors; the shipped files are "
                             "replaced only when this names dig_models/weights/garments/CLASS_skinning.safetensors)")
-        p.add_argument("--run-dir", default=None, help=f"checkpoints and logs (default runs/{run_dir}_CLASS)")
+        p.add_argument("--run-dir", default=None, help=f"checkpoints and logs (default runs/{name}_CLASS)")
         p.add_argument("--steps", type=int, default=2000)
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--body", default="anny", help="body model spec of the dataset (default anny)")
@@ -464,34 +478,35 @@ def register_train(tsub) -> None:
         p.add_argument("--max-garments", type=int, default=0,
                        help="train on the first N garments of the class, by id (default 0: all)")
         if name == "weights":
-            p.add_argument("--width", type=int, default=BlendTrainConfig.weight_width, help="w(x) hidden width")
-            p.set_defaults(func=run_train_blend)
+            p.add_argument("--width", type=int, default=WeightsTrainConfig.weight_width, help="w(x) hidden width")
+            p.set_defaults(func=run_train_weights)
         else:
-            p.add_argument("--blend", default=None, help="w(x) file from `dig train weights` "
-                                                         "(default runs/blend_CLASS/CLASS_skinning.safetensors)")
-            p.add_argument("--width", type=int, default=DeformTrainConfig.pose_width, help="Δx_θ hidden width")
-            p.add_argument("--pose-freqs", type=int, default=DeformTrainConfig.pose_freqs,
+            p.add_argument("--weights-file", default=None, help="w(x) file from `dig train weights` "
+                                                                "(default runs/weights_CLASS/CLASS_skinning.safetensors)")
+            p.add_argument("--blend", dest="weights_file", default=None, help=argparse.SUPPRESS)  # --weights-file
+            p.add_argument("--width", type=int, default=DisplacementTrainConfig.pose_width, help="Δx_θ hidden width")
+            p.add_argument("--pose-freqs", type=int, default=DisplacementTrainConfig.pose_freqs,
                            help="positional-encoding frequencies of Δx_θ's point MLP (default %(default)s)")
-            p.add_argument("--encoder-depth", type=int, default=DeformTrainConfig.encoder_depth,
+            p.add_argument("--encoder-depth", type=int, default=DisplacementTrainConfig.encoder_depth,
                            help="hidden layers of Δx_θ's pose encoder; 0: linear; -1: as the point MLP (default)")
-            p.add_argument("--pose-noise", type=float, default=DeformTrainConfig.pose_noise,
+            p.add_argument("--pose-noise", type=float, default=DisplacementTrainConfig.pose_noise,
                            help="std (rad) of the noise on the encoder's input pose in training (default 0)")
-            p.add_argument("--encoder-joints", choices=("all", "garment"), default=DeformTrainConfig.encoder_joints,
+            p.add_argument("--encoder-joints", choices=("all", "garment"), default=DisplacementTrainConfig.encoder_joints,
                            help="joints the pose encoder sees: those that move the garment (default), or all but the root")
-            p.add_argument("--lambda-order", type=float, default=DeformTrainConfig.lambda_order,
+            p.add_argument("--lambda-order", type=float, default=DisplacementTrainConfig.lambda_order,
                            help="weight of L_order (0 for the ablation; default 0.01)")
-            p.add_argument("--lambda-interp", type=float, default=DeformTrainConfig.lambda_interp)
-            p.set_defaults(func=run_train_deform)
+            p.add_argument("--lambda-interp", type=float, default=DisplacementTrainConfig.lambda_interp)
+            p.set_defaults(func=run_train_displacement)
     add_ensemble_command(tsub)
 
 
 def build_ensemble(garment_class: str, members: list, out) -> dict:
     """Write the skinning file whose Δx_θ is the mean of the ``members``' (files from ``dig train
-    deform`` sharing one w(x) and one Δx_θ architecture); returns the run summary."""
+    displacement`` sharing one w(x) and one Δx_θ architecture); returns the run summary."""
     import dataclasses
 
     import torch
-    from dig_models.garment_model import load_skinning, save_skinning
+    from dig_models.garment_model import load_skinning, save_skinning, training_record
     from dig_models.skinning import GarmentSkinning
 
     _check_class(garment_class)
@@ -504,21 +519,21 @@ def build_ensemble(garment_class: str, members: list, out) -> dict:
         if meta.get("garment_class") != garment_class:
             raise ValueError(f"{path}: a {meta.get('garment_class')!r} model, not {garment_class!r}")
         if model.pose_displacement is None or model.config.pose_members != 1:
-            raise ValueError(f"{path}: not a single Δx_θ from `dig train deform`")
+            raise ValueError(f"{path}: not a single Δx_θ from `dig train displacement`")
         if model.config != base:
             raise ValueError(f"{path}: its skinning config differs from {first_path}'s; members share one architecture")
         for k, v in model.weight_field.state_dict().items():
             if not torch.equal(v, first.weight_field.state_dict()[k]):
-                raise ValueError(f"{path}: its w(x) differs from {first_path}'s; members share one `dig train blend` file")
+                raise ValueError(f"{path}: its w(x) differs from {first_path}'s; members share one `dig train weights` file")
     ens = GarmentSkinning(dataclasses.replace(base, pose_members=len(loaded)), with_pose_displacement=True)
     ens.weight_field.load_state_dict(first.weight_field.state_dict())
     for member, (_, model, _) in zip(ens.pose_displacement.members, loaded):
         member.load_state_dict(model.pose_displacement.state_dict())
-    training = {**{k: v for k, v in loaded[0][2].get("training", {}).items() if k != "deform"},
-                "ensemble": [meta.get("training", {}).get("deform", {}) for _, _, meta in loaded]}
+    training = {**_weights_training(loaded[0][2]),
+                "ensemble": [training_record(meta, "displacement") for _, _, meta in loaded]}
     save_skinning(out, ens, garment_class, extra={"training": training})
     return {"stage": "ensemble", "garment_class": garment_class, "members": [str(p) for p, _, _ in loaded],
-            "garments": [m.get("training", {}).get("deform", {}).get("garments") for _, _, m in loaded], "out": str(out)}
+            "garments": [training_record(m, "displacement").get("garments") for _, _, m in loaded], "out": str(out)}
 
 
 def add_ensemble_command(tsub) -> None:
@@ -526,7 +541,7 @@ def add_ensemble_command(tsub) -> None:
     p = tsub.add_parser("ensemble", help="one skinning file whose Δx_θ is the mean of several `dig train displacement` files")
     p.add_argument("--garment", required=True, choices=("upper", "lower"))
     p.add_argument("--members", nargs="+", required=True, help="skinning files of `dig train displacement` (one w(x))")
-    p.add_argument("--out", required=True, help="weights file to write")
+    p.add_argument("--out", required=True, help="skinning file to write")
     p.add_argument("--run-dir", default=None, help="where summary.json goes (default: the --out folder)")
     p.set_defaults(func=run_train_ensemble)
 
@@ -548,48 +563,48 @@ def _cmd(args, name: str, extra: list[str]) -> str:
                      *(["--max-garments", str(args.max_garments)] if args.max_garments else []), *extra])
 
 
-def run_train_blend(args) -> int:
+def run_train_weights(args) -> int:
     import torch
     from dig_models.body import load_body_model
 
     torch.set_num_threads(max(1, args.threads))
-    run_dir = Path(args.run_dir or f"runs/blend_{args.garment}")
+    run_dir = Path(args.run_dir or f"runs/weights_{args.garment}")
     out = Path(args.out) if args.out else run_dir / f"{args.garment}_skinning.safetensors"
-    cfg = BlendTrainConfig(args.garment, weight_width=args.width, steps=args.steps, seed=args.seed,
-                           max_garments=args.max_garments)
-    s = train_blend(cfg, args.data, run_dir, out, load_body_model(args.body), resume=args.resume,
-                    command=_cmd(args, "blend", []), time_limit=args.time_limit)
+    cfg = WeightsTrainConfig(args.garment, weight_width=args.width, steps=args.steps, seed=args.seed,
+                             max_garments=args.max_garments)
+    s = train_weights(cfg, args.data, run_dir, out, load_body_model(args.body), resume=args.resume,
+                      command=_cmd(args, "weights", []), time_limit=args.time_limit)
     print(f"{out}: w(x) of {s['garments']} {args.garment} garments ({s['points']} target points), {s['steps']} steps "
           f"in {s['seconds']:.0f} s, final KL {s['final']['loss']:.4f}")
     return 0
 
 
-def run_train_deform(args) -> int:
+def run_train_displacement(args) -> int:
     import torch
     from dig_models.body import load_body_model
 
     torch.set_num_threads(max(1, args.threads))
-    ablation = args.lambda_order != DeformTrainConfig.lambda_order or args.lambda_interp != DeformTrainConfig.lambda_interp
-    run_dir = Path(args.run_dir or f"runs/deform_{args.garment}" + ("_ablation" if ablation else ""))
+    ablation = args.lambda_order != DisplacementTrainConfig.lambda_order or args.lambda_interp != DisplacementTrainConfig.lambda_interp
+    run_dir = Path(args.run_dir or f"runs/displacement_{args.garment}" + ("_ablation" if ablation else ""))
     out = Path(args.out) if args.out else run_dir / f"{args.garment}_skinning.safetensors"
-    blend = Path(args.blend or f"runs/blend_{args.garment}/{args.garment}_skinning.safetensors")
+    weights_file = Path(args.weights_file or f"runs/weights_{args.garment}/{args.garment}_skinning.safetensors")
     if args.pose_freqs < 0:
         raise ValueError(f"--pose-freqs must be ≥ 0, got {args.pose_freqs}")
     if args.encoder_depth < -1:
         raise ValueError(f"--encoder-depth must be ≥ -1, got {args.encoder_depth}")
     if not args.pose_noise >= 0:
         raise ValueError(f"--pose-noise must be ≥ 0, got {args.pose_noise}")
-    cfg = DeformTrainConfig(args.garment, pose_width=args.width, pose_freqs=args.pose_freqs,
-                            encoder_depth=args.encoder_depth, pose_noise=args.pose_noise,
-                            encoder_joints=args.encoder_joints, steps=args.steps,
-                            seed=args.seed, lambda_order=args.lambda_order, lambda_interp=args.lambda_interp,
-                            max_garments=args.max_garments)
-    cmd = _cmd(args, "deform", ["--blend", str(blend), "--pose-freqs", str(args.pose_freqs),
-                                "--encoder-depth", str(args.encoder_depth), "--pose-noise", str(args.pose_noise),
-                                "--encoder-joints", args.encoder_joints, "--lambda-order", str(args.lambda_order),
-                                "--lambda-interp", str(args.lambda_interp)])
-    s = train_deform(cfg, args.data, run_dir, out, blend, load_body_model(args.body), resume=args.resume, command=cmd,
-                     time_limit=args.time_limit)
+    cfg = DisplacementTrainConfig(args.garment, pose_width=args.width, pose_freqs=args.pose_freqs,
+                                  encoder_depth=args.encoder_depth, pose_noise=args.pose_noise,
+                                  encoder_joints=args.encoder_joints, steps=args.steps,
+                                  seed=args.seed, lambda_order=args.lambda_order, lambda_interp=args.lambda_interp,
+                                  max_garments=args.max_garments)
+    cmd = _cmd(args, "displacement", ["--weights-file", str(weights_file), "--pose-freqs", str(args.pose_freqs),
+                                      "--encoder-depth", str(args.encoder_depth), "--pose-noise", str(args.pose_noise),
+                                      "--encoder-joints", args.encoder_joints, "--lambda-order", str(args.lambda_order),
+                                      "--lambda-interp", str(args.lambda_interp)])
+    s = train_displacement(cfg, args.data, run_dir, out, weights_file, load_body_model(args.body), resume=args.resume,
+                           command=cmd, time_limit=args.time_limit)
     f = s["final"]
     print(f"{out}: Δx_θ on {s['train_frames']} frames of {s['garments']} {args.garment} garments, {s['steps']} steps "
           f"in {s['seconds']:.0f} s; final L1 {f['surface_mm']:.1f} mm, interp {f['interp']:.2e}, order {f['order']:.2e}")

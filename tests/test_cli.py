@@ -82,6 +82,34 @@ def test_old_spelling_runs_its_command(tmp_path, capsys):
         f"dig data preprocess: error: {tmp_path / 'missing'}: dataset folder not found"]
 
 
+def test_displacement_names_its_weights_file_and_still_takes_blend(capsys):
+    """`dig train displacement --weights-file FILE`; ``--blend FILE`` parses alike, left out of --help."""
+    from fitting.cli import build_parser
+
+    code, out, _ = _help(["train", "displacement"], capsys)
+    assert code == 0 and "--weights-file" in out and "--blend" not in out and "runs/weights_CLASS/" in out
+    for flag in ("--weights-file", "--blend"):
+        args = build_parser().parse_args(["train", "displacement", "--garment", "upper", flag, "w.safetensors"])
+        assert args.weights_file == "w.safetensors"
+    assert build_parser().parse_args(["train", "displacement", "--garment", "upper"]).weights_file is None
+
+
+@pytest.mark.parametrize("recorded,today", [
+    ("dig train blend --garment upper --steps 300", "dig train weights --garment upper --steps 300"),
+    ("dig train deform --garment upper --blend runs/blend_upper/upper_skinning.safetensors --pose-freqs 6",
+     "dig train displacement --garment upper --weights-file runs/blend_upper/upper_skinning.safetensors --pose-freqs 6"),
+    ("dig train displacement --blend=runs/deform_upper/u.safetensors",
+     "dig train displacement --weights-file=runs/deform_upper/u.safetensors"),
+    ("dig train weights --garment lower", "dig train weights --garment lower"),
+    ("dig fit --seg s.png --out runs/blend_x", "dig fit --seg s.png --out runs/blend_x"),
+])
+def test_recorded_commands_in_today_s_spelling(recorded, today):
+    """Command and flag names change; the recorded paths (the folders the run wrote) do not."""
+    from dig_models.commands import current_spelling
+
+    assert current_spelling(recorded) == today
+
+
 @pytest.mark.parametrize("argv,message", [
     (["eval", "synthetic", "--iters", "0"], "--iters must be >= 1, got 0"),
     (["eval", "synthetic", "--iters", "-5"], "--iters must be >= 1, got -5"),

@@ -13,7 +13,7 @@ from test_train_sdf import build_tiny_dataset
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory, anny_body):
     from dig_models.train_sdf import SdfTrainConfig, train_sdf
-    from dig_models.train_skinning import BlendTrainConfig, DeformTrainConfig, train_blend, train_deform
+    from dig_models.train_skinning import DisplacementTrainConfig, WeightsTrainConfig, train_displacement, train_weights
 
     root = tmp_path_factory.mktemp("tiny_eval")
     data = build_tiny_dataset(root / "data", anny_body, [("train", "upper", 0.02), ("test_hard", "upper", 0.025)],
@@ -24,14 +24,15 @@ def setup(tmp_path_factory, anny_body):
     for v in ("no-grad", "no-proc-no-grad", "no-proc"):  # the table rows' files (same net: structure only)
         (runs / f"sdf_upper_{v}").mkdir(parents=True)
         shutil.copy(w / "upper_sdf.safetensors", runs / f"sdf_upper_{v}" / "upper_sdf.safetensors")
-    blend = runs / "blend_upper" / "upper_skinning.safetensors"
-    train_blend(BlendTrainConfig("upper", weight_width=32, weight_depth=2, steps=30, batch_points=256, lr=3e-3),
-                data, runs / "blend_upper", blend, anny_body, progress=False)
-    dcfg = DeformTrainConfig("upper", pose_width=32, pose_depth=2, steps=10, surface_points=128, off_points=64,
-                             interp_points=64, order_pairs=64)
-    train_deform(dcfg, data, runs / "deform_upper", w / "upper_skinning.safetensors", blend, anny_body, progress=False)
-    (runs / "deform_upper_ablation").mkdir()
-    shutil.copy(w / "upper_skinning.safetensors", runs / "deform_upper_ablation" / "upper_skinning.safetensors")
+    weights_file = runs / "weights_upper" / "upper_skinning.safetensors"
+    train_weights(WeightsTrainConfig("upper", weight_width=32, weight_depth=2, steps=30, batch_points=256, lr=3e-3),
+                  data, runs / "weights_upper", weights_file, anny_body, progress=False)
+    dcfg = DisplacementTrainConfig("upper", pose_width=32, pose_depth=2, steps=10, surface_points=128, off_points=64,
+                                   interp_points=64, order_pairs=64)
+    train_displacement(dcfg, data, runs / "displacement_upper", w / "upper_skinning.safetensors", weights_file,
+                       anny_body, progress=False)
+    (runs / "displacement_upper_ablation").mkdir()
+    shutil.copy(w / "upper_skinning.safetensors", runs / "displacement_upper_ablation" / "upper_skinning.safetensors")
     return data, w, runs, root
 
 
@@ -149,12 +150,12 @@ def test_eval_models_order_pair_from_named_files(setup, capsys):
     shutil.copy(w / "upper_skinning.safetensors", ref)
     args = ["eval", "models", "--data", str(data), "--weights", str(w), "--runs", str(runs), "--out", str(out),
             "--garment", "upper", "--resolution", "33", "--tables", "order",
-            "--order-ablation", "{runs}/deform_{cls}_ablation/{cls}_skinning.safetensors"]
+            "--order-ablation", "{runs}/displacement_{cls}_ablation/{cls}_skinning.safetensors"]
     assert main(args + ["--order-reference", str(root / "order_ref" / "{cls}_skinning.safetensors")]) == 0
     t = json.loads((out / "eval_models.json").read_text())["classes"]["upper"]["order"]
     (no, a), (yes, b) = t.items()
     assert no.startswith("w/o L_order") and yes.startswith("w/ L_order (λ=")
-    assert a["file"] == str(runs / "deform_upper_ablation" / "upper_skinning.safetensors") and b["file"] == str(ref)
+    assert a["file"] == str(runs / "displacement_upper_ablation" / "upper_skinning.safetensors") and b["file"] == str(ref)
     assert a["ED"] == pytest.approx(b["ED"]) and a["IR"] == pytest.approx(b["IR"])  # one network on both sides
     assert "file" not in capsys.readouterr().out.split("L_order ablation")[1].split("\n")[2]  # not a column
     assert main(args + ["--order-reference", str(root / "nope_{cls}.safetensors")]) == 0

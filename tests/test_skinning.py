@@ -33,7 +33,7 @@ def test_drape_with_body_weights_equals_body_lbs(anny_body):
     idx = torch.tensor([0, 500, 4000, 9000, 13000])
     mean = body(torch.zeros(1, 6)).canonical_vertices[0, idx]
     inputs = DrapeInputs(points=mean[None], skin_weights=body.skinning_weights[idx], top_index=idx[:, None],
-                         top_weight=torch.ones(len(idx), 1), pose_matrices=sk.pose_displacement.blend_matrices(mean[None]))
+                         top_weight=torch.ones(len(idx), 1), pose_matrices=sk.pose_displacement.pose_matrices(mean[None]))
     g = torch.Generator().manual_seed(3)
     betas, pose = torch.randn(2, 6, generator=g), 0.3 * torch.randn(2, 31, 3, generator=g)
     out = body(betas, pose, torch.tensor([[0.0, 0.1, 2.0], [0.3, 0.0, 1.5]]))
@@ -125,12 +125,15 @@ def test_ensemble_drapes_with_the_mean_displacement_and_round_trips(anny_body, t
         torch.nn.init.normal_(m.pose_displacement.blend[-1].weight, std=0.01)
     for p in b.pose_displacement.encoder.parameters():  # a different second network
         torch.nn.init.normal_(p, std=0.3)
-    for name, m in (("a", a), ("b", b)):
-        save_skinning(tmp_path / f"{name}.safetensors", m, "upper")  # fp16, as `dig train displacement` writes
-    build_ensemble("upper", [tmp_path / "a.safetensors", tmp_path / "b.safetensors"], tmp_path / "e.safetensors")
+    w_rec, a_rec, b_rec = {"steps": 3}, {"steps": 4, "garments": 2}, {"steps": 5, "garments": 3}
+    records = {"a": {"blend": w_rec, "deform": a_rec}, "b": {"weights": w_rec, "displacement": b_rec}}  # either key
+    for name, m in (("a", a), ("b", b)):  # fp16, as `dig train displacement` writes
+        save_skinning(tmp_path / f"{name}.safetensors", m, "upper", extra={"training": records[name]})
+    s = build_ensemble("upper", [tmp_path / "a.safetensors", tmp_path / "b.safetensors"], tmp_path / "e.safetensors")
     a, b = (load_skinning(tmp_path / f"{name}.safetensors")[0] for name in "ab")
     ens, meta = load_skinning(tmp_path / "e.safetensors")
     assert ens.config.pose_members == 2 and len(ens.pose_displacement.members) == 2
+    assert meta["training"] == {"weights": w_rec, "ensemble": [a_rec, b_rec]} and s["garments"] == [2, 3]
 
     x = torch.rand(50, 3) * 0.4 - 0.2
     betas = 0.5 * torch.randn(2, anny_body.num_betas)

@@ -27,8 +27,8 @@ def _out_of(argv, monkeypatch) -> Path:
         monkeypatch.setattr(*name, f)
 
     capture((ts, "train_sdf"), 3)
-    capture((tk, "train_blend"), 3)
-    capture((tk, "train_deform"), 3)
+    capture((tk, "train_weights"), 3)
+    capture((tk, "train_displacement"), 3)
     capture((ppt, "run_training"), 2)
     monkeypatch.setattr(dig_models.body, "load_body_model", lambda spec: None)
     args = build_parser().parse_args(argv)
@@ -39,8 +39,8 @@ def _out_of(argv, monkeypatch) -> Path:
 
 @pytest.mark.parametrize("argv, default", [
     (["train", "sdf", "--garment", "upper"], "runs/sdf_upper_full/upper_sdf.safetensors"),
-    (["train", "weights", "--garment", "lower"], "runs/blend_lower/lower_skinning.safetensors"),
-    (["train", "displacement", "--garment", "upper"], "runs/deform_upper/upper_skinning.safetensors"),
+    (["train", "weights", "--garment", "lower"], "runs/weights_lower/lower_skinning.safetensors"),
+    (["train", "displacement", "--garment", "upper"], "runs/displacement_upper/upper_skinning.safetensors"),
     (["train", "pose-prior"], "runs/pose_prior/cmu_mb.safetensors"),
 ])
 def test_default_out_is_the_run_folder(argv, default, monkeypatch, tmp_path):

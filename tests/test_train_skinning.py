@@ -94,39 +94,40 @@ def _train_error(data, weights_file, body) -> float:
     return float(1000 * (posed - fr["garment_vertices"]).norm(dim=-1).mean())
 
 
-def test_blend_then_deform_learn_resume_and_load(tiny_data, tmp_path, anny_body, monkeypatch):
+def test_weights_then_displacement_learn_resume_and_load(tiny_data, tmp_path, anny_body, monkeypatch):
     from dig_models.garment_model import load_garment_model, save_sdf
     from dig_models.sdf import GarmentSDF, GarmentSDFConfig
-    from dig_models.train_skinning import BlendTrainConfig, DeformTrainConfig, train_blend, train_deform
+    from dig_models.train_skinning import DisplacementTrainConfig, WeightsTrainConfig, train_displacement, train_weights
 
     body = anny_body
-    bcfg = BlendTrainConfig("upper", weight_width=32, weight_depth=2, steps=60, batch_points=256, lr=3e-3,
-                            checkpoint_seconds=1e9)
-    blend_file = tmp_path / "blend" / "upper_skinning.safetensors"
-    sb = train_blend(bcfg, tiny_data, tmp_path / "blend", blend_file, body, progress=False)
-    hist = torch.load(tmp_path / "blend" / "checkpoint.pt", weights_only=False)["history"]
-    assert sb["points"] > 1000 and hist[-1]["loss"] < 0.8 * hist[0]["loss"], hist
+    wcfg = WeightsTrainConfig("upper", weight_width=32, weight_depth=2, steps=60, batch_points=256, lr=3e-3,
+                              checkpoint_seconds=1e9)
+    weights_file = tmp_path / "weights" / "upper_skinning.safetensors"
+    sw = train_weights(wcfg, tiny_data, tmp_path / "weights", weights_file, body, progress=False)
+    hist = torch.load(tmp_path / "weights" / "checkpoint.pt", weights_only=False)["history"]
+    assert sw["points"] > 1000 and hist[-1]["loss"] < 0.8 * hist[0]["loss"], hist
 
-    dcfg = DeformTrainConfig("upper", pose_width=32, pose_depth=2, steps=40, frames_per_step=2, surface_points=256,
-                             off_points=128, interp_points=128, order_pairs=128, lr=3e-3, checkpoint_seconds=1e9)
+    dcfg = DisplacementTrainConfig("upper", pose_width=32, pose_depth=2, steps=40, frames_per_step=2,
+                                   surface_points=256, off_points=128, interp_points=128, order_pairs=128, lr=3e-3,
+                                   checkpoint_seconds=1e9)
     out = tmp_path / "w" / "upper_skinning.safetensors"
-    sd = train_deform(dcfg, tiny_data, tmp_path / "d", out, blend_file, body, progress=False)
+    sd = train_displacement(dcfg, tiny_data, tmp_path / "d", out, weights_file, body, progress=False)
     assert sd["train_frames"] == 9  # 10 frames, the last (TEST EASY) held out
     hist = torch.load(tmp_path / "d" / "checkpoint.pt", weights_only=False)["history"]
     assert all(np.isfinite(h["loss"]) and h["order"] >= 0 and h["interp"] >= 0 for h in hist)
     # on all train frames, Δx_θ lowers the error of the frozen-w draping it started from
-    err_before, err_after = _train_error(tiny_data, blend_file, body), _train_error(tiny_data, out, body)
+    err_before, err_after = _train_error(tiny_data, weights_file, body), _train_error(tiny_data, out, body)
     assert err_after < 0.95 * err_before, (err_before, err_after)
 
     # interrupted at step 15 and resumed: the same Δx_θ as the uninterrupted run; the resumed
     # run takes the prepared sequences from the run folder's cache
-    train_deform(dcfg, tiny_data, tmp_path / "d2", tmp_path / "d2" / "x.safetensors", blend_file, body,
-                 progress=False, stop_at=15)
+    train_displacement(dcfg, tiny_data, tmp_path / "d2", tmp_path / "d2" / "x.safetensors", weights_file, body,
+                       progress=False, stop_at=15)
     cache = tmp_path / "d2" / "prepared.pt"
     assert cache.is_file()
     cached_at = cache.stat().st_mtime_ns
-    train_deform(dcfg, tiny_data, tmp_path / "d2", tmp_path / "d2" / "y.safetensors", blend_file, body,
-                 progress=False, resume=True)
+    train_displacement(dcfg, tiny_data, tmp_path / "d2", tmp_path / "d2" / "y.safetensors", weights_file, body,
+                       progress=False, resume=True)
     assert cache.stat().st_mtime_ns == cached_at  # loaded, not recomputed
     a = torch.load(tmp_path / "d" / "checkpoint.pt", weights_only=False)["modules"]["pose_displacement"]
     b = torch.load(tmp_path / "d2" / "checkpoint.pt", weights_only=False)["modules"]["pose_displacement"]
@@ -142,16 +143,19 @@ def test_blend_then_deform_learn_resume_and_load(tiny_data, tmp_path, anny_body,
     calls, real = [], ts.prepare_sequence
     monkeypatch.setattr(ts, "prepare_sequence", lambda seq, *a, **k: calls.append(seq["id"]) or real(seq, *a, **k))
     (tmp_path / "d3").mkdir()
-    shutil.copy(cache, tmp_path / "d3" / "prepared.pt")
-    train_deform(dcfg, tiny_data, tmp_path / "d3", tmp_path / "d3" / "x.safetensors", blend_file, body,
-                 progress=False, stop_at=1)
+    # a cache whose key names the w(x) file's hash "blend" is the same cache
+    old = torch.load(cache, weights_only=False)
+    old["key"] = {("blend" if k == "weights_file" else k): v for k, v in old["key"].items()}
+    torch.save(old, tmp_path / "d3" / "prepared.pt")
+    train_displacement(dcfg, tiny_data, tmp_path / "d3", tmp_path / "d3" / "x.safetensors", weights_file, body,
+                       progress=False, stop_at=1)
     assert calls == []
     frames = next(tiny_data.glob("train_upper_*")) / "frames.npz"
     st = frames.stat()
     os.utime(frames, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
     try:
-        train_deform(dcfg, tiny_data, tmp_path / "d3", tmp_path / "d3" / "x.safetensors", blend_file, body,
-                     progress=False, stop_at=1)
+        train_displacement(dcfg, tiny_data, tmp_path / "d3", tmp_path / "d3" / "x.safetensors", weights_file, body,
+                           progress=False, stop_at=1)
     finally:
         os.utime(frames, ns=(st.st_atime_ns, st.st_mtime_ns))
     assert calls == [frames.parent.name]
@@ -160,26 +164,28 @@ def test_blend_then_deform_learn_resume_and_load(tiny_data, tmp_path, anny_body,
              "upper", ["g"])
     gm = load_garment_model("upper", path=tmp_path / "w")
     assert gm.skinning.pose_displacement is not None
-    assert gm.meta["skinning"]["training"]["deform"]["steps"] == 40
-    assert gm.meta["skinning"]["training"]["blend"]["steps"] == 60
-    # the frozen weight field came through deform training unchanged (to fp16)
-    wb = torch.load(tmp_path / "blend" / "checkpoint.pt", weights_only=False)["modules"]["model"]
+    training = gm.meta["skinning"]["training"]
+    assert set(training) == {"weights", "displacement"}
+    assert training["displacement"]["steps"] == 40 and training["displacement"]["stage"] == "displacement"
+    assert training["weights"]["steps"] == 60 and training["weights"]["stage"] == "weights"
+    # the frozen weight field came through displacement training unchanged (to fp16)
+    wb = torch.load(tmp_path / "weights" / "checkpoint.pt", weights_only=False)["modules"]["model"]
     ws = gm.skinning.weight_field.state_dict()
     for k, v in ws.items():
         assert torch.allclose(v, wb["weight_field." + k], atol=2e-3 * max(1.0, float(v.abs().max()))), k
 
 
-def test_deform_rejects_a_weight_field_of_the_other_class(tiny_data, tmp_path, anny_body):
+def test_displacement_rejects_a_weight_field_of_the_other_class(tiny_data, tmp_path, anny_body):
     from dig_models.garment_model import save_skinning
     from dig_models.skinning import GarmentSkinning
-    from dig_models.train_skinning import BlendTrainConfig, DeformTrainConfig, _skinning_config, train_deform
+    from dig_models.train_skinning import DisplacementTrainConfig, WeightsTrainConfig, _skinning_config, train_displacement
 
-    sk = GarmentSkinning(_skinning_config(anny_body, BlendTrainConfig("lower", weight_width=16, weight_depth=1)),
+    sk = GarmentSkinning(_skinning_config(anny_body, WeightsTrainConfig("lower", weight_width=16, weight_depth=1)),
                          with_pose_displacement=False)
     save_skinning(tmp_path / "lower.safetensors", sk, "lower")
     with pytest.raises(ValueError, match="lower"):
-        train_deform(DeformTrainConfig("upper", steps=1), tiny_data, tmp_path / "d", tmp_path / "o.safetensors",
-                     tmp_path / "lower.safetensors", anny_body, progress=False)
+        train_displacement(DisplacementTrainConfig("upper", steps=1), tiny_data, tmp_path / "d",
+                           tmp_path / "o.safetensors", tmp_path / "lower.safetensors", anny_body, progress=False)
     assert not (tmp_path / "o.safetensors").exists()
 
 
@@ -193,7 +199,7 @@ def test_pose_noise_reaches_the_pose_encoder_only(anny_body):
 
     from dig_models.geometry.mesh_queries import MeshQuery
     from dig_models.skinning import GarmentSkinning, SkinningConfig
-    from dig_models.train_skinning import DeformTrainConfig, _SeqData, deform_step_loss
+    from dig_models.train_skinning import DisplacementTrainConfig, _SeqData, displacement_step_loss
 
     body = anny_body
     torch.manual_seed(0)
@@ -209,12 +215,12 @@ def test_pose_noise_reaches_the_pose_encoder_only(anny_body):
                   shell_closest=torch.as_tensor(cKDTree(x.numpy()).query(shell.numpy())[1]), n_surface=20,
                   pairs=torch.tensor([[0, 1], [2, 3], [4, 5]]))
     query = MeshQuery(rest.numpy(), body.faces.numpy())
-    cfg = DeformTrainConfig("upper", surface_points=32, off_points=8, interp_points=8, order_pairs=2)
+    cfg = DisplacementTrainConfig("upper", surface_points=32, off_points=8, interp_points=8, order_pairs=2)
     noisy = replace(cfg, pose_noise=0.2)
     frames = torch.tensor([0, 2])
 
     def loss(c, seed=1):
-        return float(deform_step_loss(model, body, query, sd, frames, c, np.random.default_rng(seed))["loss"])
+        return float(displacement_step_loss(model, body, query, sd, frames, c, np.random.default_rng(seed))["loss"])
 
     assert loss(cfg) == loss(noisy)
     torch.nn.init.normal_(model.pose_displacement.blend[-1].weight, std=0.01)
@@ -225,14 +231,25 @@ def test_pose_noise_reaches_the_pose_encoder_only(anny_body):
 def test_max_garments_trains_on_the_first_garments_by_id(tiny_data, tmp_path, anny_body):
     """A grown dataset keeps its old garments first: --max-garments N reproduces a run made on
     the first N."""
-    from dig_models.train_skinning import BlendTrainConfig, train_blend
+    from dig_models.train_skinning import WeightsTrainConfig, train_weights
 
-    cfg = BlendTrainConfig("upper", weight_width=16, weight_depth=1, steps=2, batch_points=64, max_garments=1,
-                           checkpoint_seconds=1e9)
-    s = train_blend(cfg, tiny_data, tmp_path / "b", tmp_path / "b" / "w.safetensors", anny_body, progress=False)
+    cfg = WeightsTrainConfig("upper", weight_width=16, weight_depth=1, steps=2, batch_points=64, max_garments=1,
+                             checkpoint_seconds=1e9)
+    s = train_weights(cfg, tiny_data, tmp_path / "b", tmp_path / "b" / "w.safetensors", anny_body, progress=False)
     first = sorted(p.name for p in tiny_data.glob("train_upper_*"))[0]
     assert s["garments"] == 1
     assert torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["garment_ids"] == [first]
     with pytest.raises(ValueError, match="max-garments"):
-        train_blend(BlendTrainConfig("upper", max_garments=-1), tiny_data, tmp_path / "c", tmp_path / "c" / "w", anny_body,
-                    progress=False)
+        train_weights(WeightsTrainConfig("upper", max_garments=-1), tiny_data, tmp_path / "c", tmp_path / "c" / "w",
+                      anny_body, progress=False)
+
+
+def test_a_displacement_file_carries_its_weights_record_under_today_s_key():
+    """A w(x) file whose record says ``blend`` (and a full file's ``deform``) gives a new file a
+    ``weights`` record and no old Δx_θ one."""
+    from dig_models.train_skinning import _weights_training
+
+    rec = {"stage": "blend", "steps": 300, "command": "dig train blend --garment upper"}
+    assert _weights_training({"training": {"blend": rec, "deform": {"steps": 5}}}) == {"weights": rec}
+    assert _weights_training({"training": {"weights": rec, "displacement": {"steps": 5}}}) == {"weights": rec}
+    assert _weights_training({}) == {}
