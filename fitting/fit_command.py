@@ -40,7 +40,7 @@ def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instan
                 body_init: str | None = None, garments: str = "auto") -> FitInputs:
     """Read and validate every input of a fit; raises ValueError / FileNotFoundError."""
     from fitting.camera import load_camera
-    from fitting.inputs import (garments_present, load_body_init, load_instances, load_keypoints,
+    from fitting.inputs import (Keypoints, garments_present, load_body_init, load_instances, load_keypoints,
                                 load_label_ids, load_photo, select_person)
     from fitting.labels import HEAD_IDS, to_dig_labels
     from fitting.part_keypoints import faces_away, keypoints_from_parts
@@ -73,6 +73,9 @@ def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instan
         lab = select_person(lab, None, None, seg)
     parts = keypoints_from_parts(np.where(lab > 0, ids, 0), lab, labels)
     away = faces_away(np.where(lab > 0, ids, 0), lab, labels)
+    if away and parts is not None and "nose" in parts.joints:  # the "face" seen from behind is an ear
+        keep = [k for k, j in enumerate(parts.joints) if j != "nose"]
+        parts = Keypoints(parts.xy[keep], parts.confidence[keep], tuple(parts.joints[k] for k in keep)) if keep else None
     # hair and face (HEAD_IDS[1:]; a hat's height varies)
     head = np.isin(ids, HEAD_IDS[labels][1:]) & (lab > 0) if HEAD_IDS[labels] else None
     photo = load_photo(image, size) if image else None

@@ -20,10 +20,15 @@ PART_POINTS = {
 }
 PART_POINTS["lip"] = PART_POINTS["cihp"]
 PART_CONFIDENCE = 0.5
+# the face label's share of face + hair below which a head is seen from behind; a face seen from
+# the front, long hair around it, keeps a quarter or more
+FACE_SHARE_FROM_BEHIND = 0.15
 
 
 def faces_away(ids: np.ndarray, dig_labels: np.ndarray, convention: str, min_pixels: int = 12) -> bool:
-    """Whether the one person in ``dig_labels`` shows the back of the head: hair, and no face."""
+    """Whether the one person in ``dig_labels`` shows the back of the head: hair, and no face or a
+    face label under :data:`FACE_SHARE_FROM_BEHIND` of the head (from behind, parsers label an
+    ear or the edge of the neck as face)."""
     from fitting.labels import HEAD_IDS
 
     if convention not in PART_POINTS:
@@ -31,7 +36,7 @@ def faces_away(ids: np.ndarray, dig_labels: np.ndarray, convention: str, min_pix
     person = dig_labels > 0
     face = int((np.isin(ids, PART_POINTS[convention][0][1]) & person).sum())
     hair = int((np.isin(ids, HEAD_IDS[convention][:-1]) & person).sum())
-    return face < min_pixels <= hair
+    return hair >= min_pixels and (face < min_pixels or face < FACE_SHARE_FROM_BEHIND * (face + hair))
 
 
 def keypoints_facing_away(keypoints: Keypoints) -> bool:

@@ -288,6 +288,12 @@ def test_part_keypoints_from_a_drawn_parse():
     assert not faces_away(ids, dig, "cihp")
     back = np.where(ids == 13, 2, ids).astype(np.uint8)  # the back of the head: hair, no face
     assert faces_away(back, to_dig_labels(back, "cihp"), "cihp")
+    ear = back.copy()
+    ear[9:12, 34:36] = 13  # an ear's sliver labelled face: still the back of the head
+    assert (ear == 13).sum() >= 6 and faces_away(ear, to_dig_labels(ear, "cihp"), "cihp", min_pixels=4)
+    long_hair = ids.copy()
+    long_hair[5:40, 20:25] = long_hair[5:40, 35:40] = 2  # hair falling past a face seen from the front
+    assert not faces_away(long_hair, to_dig_labels(long_hair, "cihp"), "cihp")
     assert keypoints_from_parts(ids, dig, "simple") is None
 
 
