@@ -5,7 +5,8 @@ Files (camera frame, metres): ``body.obj``, ``upper.obj``, ``lower.obj``,
 ``overlay.png``, ``masks.png`` (rows: body, upper, lower; columns: target | fit |
 difference), ``loss.png`` (loss terms per iteration and IoU per stage, :mod:`fitting.plots`),
 ``fit.glb`` (body, garments and camera in one glTF binary) and, with a garment,
-``canonical.glb`` (the ``*_canonical`` garments) (:mod:`fitting.gltf`).
+``canonical.glb`` (the ``*_canonical`` garments) (:mod:`fitting.gltf`), and ``report.html``, all of
+it on one page that opens from disk (:mod:`fitting.report_html`).
 They are written into a hidden temporary folder beside the output folder and moved in only
 when all exist, so a failed run leaves nothing behind.
 """
@@ -25,6 +26,7 @@ from fitting.fit import FitResult
 from fitting.gltf import write_canonical_glb, write_fit_glb
 from fitting.labels import DIG_CLASSES
 from fitting.plots import write_loss_png
+from fitting.report_html import write_report_html
 
 CLASS_COLOURS = np.array([[230, 180, 140], [60, 120, 220], [220, 80, 60]], dtype=np.float32)  # body, upper, lower (RGB)
 
@@ -129,6 +131,7 @@ def write_outputs(out_dir: str | Path, result: FitResult, body_model_name: str, 
         write_fit_glb(tmp / "fit.glb", posed, class_colours(), result.camera)
         if canonical:
             write_canonical_glb(tmp / "canonical.glb", canonical, class_colours())
+        write_report_html(tmp, class_colours(), title=f"DIG fit: {out_dir.name}")
         out_dir.mkdir(parents=True, exist_ok=True)
         # the folder's commit, not a file write (so not dig_models.files): each file is complete in tmp
         for f in sorted(tmp.iterdir()):

@@ -17,7 +17,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-FIT_FILES = {"body.obj", "params.json", "report.json", "overlay.png", "masks.png", "loss.png", "fit.glb"}
+FIT_FILES = {"body.obj", "params.json", "report.json", "overlay.png", "masks.png", "loss.png", "fit.glb",
+             "report.html"}
 TINY = ["--labels", "simple", "--iters", "6", "--resolution", "64", "--no-progress"]
 
 

@@ -117,7 +117,7 @@ def test_tiny_end_to_end_fit_writes_everything(tmp_path, anny_body, tiny_weights
     res = run_fit(inputs, str(out), cfg, weights=str(tiny_weights), show_progress=False)
     names = sorted(p.name for p in out.iterdir())
     assert names == sorted(["body.obj", "upper.obj", "upper_canonical.obj", "params.json", "report.json", "overlay.png",
-                            "masks.png", "loss.png", "fit.glb", "canonical.glb"])
+                            "masks.png", "loss.png", "fit.glb", "canonical.glb", "report.html"])
     rep = json.loads((out / "report.json").read_text())
     assert rep["iterations"] == 14 and set(rep["iou"]) == {"body", "upper"}
     assert rep["pose_space"]["chosen"] in ("angles", "latent") and set(rep["pose_space"]["data_terms"]) == {
