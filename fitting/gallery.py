@@ -2,7 +2,8 @@
 seconds, worst (lowest mean IoU) first, and the failures with their one-line reason.
 
 One static page that opens from disk: no scripts, no network, the pictures by relative link
-(thumbnails in ``DIR/gallery/<item>.jpg``, each linking to ``DIR/<item>/overlay.png``).
+(thumbnails in ``DIR/gallery/<item>.jpg``, each linking to the item's ``report.html``, or to its
+``overlay.png`` where it has no report).
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from pathlib import Path
 from urllib.parse import quote
 
 from dig_models.files import atomic_write
+from fitting.report_html import REPORT_HTML
 
 THUMB_PX = 256  # the thumbnails' longer side
 GALLERY = "gallery"
@@ -63,7 +65,8 @@ def write_thumbnail(out: Path, item: str, png: bytes) -> None:
 def _card(row: dict, classes) -> str:
     name, iou = row["item"], row.get("iou") or {}
     link = quote(name)
-    thumb = f'<a href="{link}/overlay.png"><img src="{GALLERY}/{link}.jpg" alt="{html.escape(name)}"></a>' \
+    target = f"{link}/{REPORT_HTML}" if row.get("report") else f"{link}/overlay.png"
+    thumb = f'<a href="{target}"><img src="{GALLERY}/{link}.jpg" alt="{html.escape(name)}"></a>' \
         if row.get("thumbnail", True) else '<div class="bad">no overlay</div>'
     nums = " ".join(f"{c} {iou[c]:.3f}" for c in classes if c in iou)
     secs = row.get("seconds")
@@ -74,7 +77,8 @@ def _card(row: dict, classes) -> str:
 
 def gallery_html(rows: list[dict], classes=("body", "upper", "lower"), title: str = "dig batch") -> str:
     """The page of ``rows``: dicts with ``item``, ``status`` (``ok``, ``failed`` or ``pending``),
-    ``iou`` ({class: IoU}), ``seconds``, ``error`` (a failure's line), ``thumbnail`` (False: none)."""
+    ``iou`` ({class: IoU}), ``seconds``, ``error`` (a failure's line), ``thumbnail`` (False: none),
+    ``report`` (True: the item has a ``report.html``)."""
     ok = sorted((r for r in rows if r["status"] == "ok"),
                 key=lambda r: (math.isnan(m := mean_iou(r.get("iou") or {})), m, r["item"]))
     failed = [r for r in rows if r["status"] == "failed"]
@@ -101,11 +105,13 @@ def gallery_html(rows: list[dict], classes=("body", "upper", "lower"), title: st
 
 def write_gallery(out: str | Path, rows: list[dict], classes=("body", "upper", "lower")) -> None:
     """``out/index.html`` of ``rows`` (:func:`gallery_html`), atomically; an ok item without a
-    thumbnail gets one from ``out/<item>/overlay.png`` when that exists."""
+    thumbnail gets one from ``out/<item>/overlay.png`` when that exists; an item with an
+    ``out/<item>/report.html`` links to it."""
     out = Path(out)
     shown = []
     for r in rows:
         r = dict(r)
+        r.setdefault("report", (out / r["item"] / REPORT_HTML).is_file())
         if r["status"] == "ok" and not (out / GALLERY / f"{r['item']}.jpg").is_file():
             try:
                 write_thumbnail(out, r["item"], (out / r["item"] / "overlay.png").read_bytes())
