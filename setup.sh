@@ -25,4 +25,4 @@ echo "== dig doctor"
 echo "== main job: dig fit on the shipped example (examples/README.md)"
 .venv/bin/dig fit --seg examples/tshirt_trousers/seg.png --camera examples/tshirt_trousers/camera.json \
     --keypoints examples/tshirt_trousers/keypoints.json --out out/tshirt_trousers --overwrite
-echo "== done: look at out/tshirt_trousers/overlay.png, masks.png and report.json"
+echo "== done: open out/tshirt_trousers/report.html in a browser (or look at overlay.png, masks.png, report.json)"
