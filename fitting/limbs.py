@@ -36,10 +36,6 @@ LIMBS = (
     (("LeftArm", "LeftForeArm"), ("LeftForeArm", "LeftHand")),
     (("RightArm", "RightForeArm"), ("RightForeArm", "RightHand")),
 )
-# a limb's upper joint -> the keypoints at its far end (a joint, or a surface point of the body):
-# without the middle keypoint (elbow, knee) the whole limb is lifted straight onto the first one given
-LIMB_ENDS = {"LeftArm": ("LeftHand", "LeftFingerBase"), "RightArm": ("RightHand", "RightFingerBase"),
-             "LeftUpLeg": ("LeftFoot",), "RightUpLeg": ("RightFoot",)}
 # the hinged joints (knees, elbows): their flexion axis in the rest pose is ⟂ the lower bone and
 # the body's forward direction (+z of the rest frame)
 # and which way they flex about that axis (+1: towards the front, as the elbows; −1: the knees)

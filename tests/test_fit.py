@@ -440,40 +440,6 @@ def test_lift_limbs_puts_joints_on_their_keypoints(anny_body):
     assert before.max() > 20.0 and (after < 0.01).sum() >= 7 and after.max() < 2.5, (before, after)
 
 
-def test_lift_limbs_without_middle_keypoints_turns_whole_limbs(anny_body):
-    """With only hands and feet (what a parse gives, :mod:`fitting.part_keypoints`), each limb
-    is turned straight about its upper joint so that its end lands on its keypoint's ray: a
-    raised arm and a leg stepping out start where the parse shows them."""
-    from fitting.inputs import Keypoints
-
-    cam = Camera(300.0, 300.0, 64.0, 64.0, 128, 128)
-    pose, transl = upright((0.0, 0.1, 4.0))
-    truth = pose.clone()
-    truth[0, anny_body.joint_index("LeftArm")] = torch.tensor((0.0, 0.0, -1.6))  # raised sideways
-    truth[0, anny_body.joint_index("RightUpLeg")] = torch.tensor((0.0, 0.0, 0.5))  # stepping out
-    names = ["LeftFingerBase", "RightFingerBase", "LeftFoot", "RightFoot"]
-    with torch.no_grad():
-        out = anny_body(None, truth, transl)
-        uv = cam.project(anny_body.points(out, names)[0]).numpy()
-    keypoints = Keypoints(uv, np.full(4, 0.5), tuple(names))
-    target = MaskRenderer(cam, 3, 4).render_target([MeshInput(out.vertices[0], anny_body.faces, 0)], spp=8)
-    f = Fitter(anny_body, {}, target, cam, FitConfig(), keypoints=keypoints, init={"transl": transl[0].numpy()})
-    f.params.pose.data[0, 0] = pose[0, 0]
-    f.params.betas.data[:] = 0.0  # the body that made the keypoints: bone lengths match
-
-    def pixel_error():
-        with torch.no_grad():
-            got = cam.project(anny_body.points(anny_body(f.params.betas, f.params.pose, f.params.transl), names)[0])
-        return (got - torch.as_tensor(uv)).norm(dim=-1)
-
-    before = pixel_error()
-    moved = f.lift_limbs()
-    assert set(moved) == {"LeftArm>LeftFingerBase", "RightArm>RightFingerBase", "LeftUpLeg>LeftFoot",
-                          "RightUpLeg>RightFoot"}
-    after = pixel_error()
-    assert before[0] > 30.0 and before[3] > 10.0 and after.max() < 1.0, (before, after)
-
-
 def test_global_stage_keypoints_follow_the_initial_pose(anny_body):
     """Without an initial pose the global stage fits the trunk's keypoints only (the limbs are
     still in the rest pose); with one, every keypoint; the later stages always use all."""

@@ -7,7 +7,7 @@ import time
 
 import torch
 
-from fitting.limbs import HINGES, LIMB_ENDS, LIMBS, flip_rotation, hinge_rotation, lift_bone, rotate_subtree
+from fitting.limbs import HINGES, LIMBS, flip_rotation, hinge_rotation, lift_bone, rotate_subtree
 
 logger = logging.getLogger(__name__)
 
@@ -20,44 +20,29 @@ class LimbMoves:
     @torch.no_grad()
     def lift_limbs(self) -> list[str]:
         """Turn each limb bone onto its child's keypoint ray (:func:`fitting.limbs.lift_bone`),
-        parents first; bones whose two keypoints are not both confident stay. A limb without its
-        middle keypoint (elbow, knee: a parse gives hands and feet only) is turned straight
-        about its upper joint onto its far end's ray (:data:`fitting.limbs.LIMB_ENDS`). Returns
-        the joints moved."""
+        parents first; bones whose two keypoints are not both confident stay. Returns the bones moved."""
         p, b, moved = self.params, self.body, []
+        names = self._kp_names or []
+        s = float(torch.exp(p.log_focal))
         for limb in LIMBS:
             for joint, child in limb:
-                if self._confident(joint) and self._confident(child):
-                    out = b(p.betas, p.pose, p.transl)
-                    joints = out.joints[0]
-                    ji, ci = b.joint_index(joint), b.joint_index(child)
-                    hinge = self.hinge_axis(out, joint, child) if joint in HINGES else None
-                    q = lift_bone(joints[ji], joints[ci], self._keypoint_ray(child), hinge, HINGES.get(joint, 0))
-                    p.pose.copy_(rotate_subtree(b, p.betas, p.pose.detach(), p.transl, ji, q))
-                    moved.append(joint)
-            (upper, middle), _ = limb
-            end = next((e for e in LIMB_ENDS[upper] if self._confident(e)), None)
-            if upper in moved or self._confident(middle) or end is None:
-                continue
-            out = b(p.betas, p.pose, p.transl)
-            ji = b.joint_index(upper)
-            q = lift_bone(out.joints[0, ji], b.points(out, [end])[0, 0], self._keypoint_ray(end))
-            p.pose.copy_(rotate_subtree(b, p.betas, p.pose.detach(), p.transl, ji, q))
-            moved.append(f"{upper}>{end}")
+                if joint not in names or child not in names:
+                    continue
+                k_j, k_c = names.index(joint), names.index(child)
+                if min(float(self._kp_conf[k_j]), float(self._kp_conf[k_c])) < 0.1:
+                    continue
+                u, v = self._kp_xy[k_c]
+                cam = self.camera
+                ray = torch.tensor([(float(u) - cam.cx) / (cam.fx * s), (float(v) - cam.cy) / (cam.fy * s), 1.0])
+                out = b(p.betas, p.pose, p.transl)
+                joints = out.joints[0]
+                ji, ci = b.joint_index(joint), b.joint_index(child)
+                hinge = self.hinge_axis(out, joint, child) if joint in HINGES else None
+                q = lift_bone(joints[ji], joints[ci], ray, hinge, HINGES.get(joint, 0))
+                p.pose.copy_(rotate_subtree(b, p.betas, p.pose.detach(), p.transl, ji, q))
+                moved.append(joint)
         logger.info("limbs lifted onto the keypoints: %s", ", ".join(moved) or "none")
         return moved
-
-    def _confident(self, name: str, at_least: float = 0.1) -> bool:
-        """Whether keypoint ``name`` is fitted with a confidence of at least ``at_least``."""
-        names = self._kp_names or []
-        return name in names and float(self._kp_conf[names.index(name)]) >= at_least
-
-    def _keypoint_ray(self, name: str) -> torch.Tensor:
-        """(3,) the camera ray through keypoint ``name``, in the frame the body is posed in
-        (the focal factor s applied)."""
-        u, v = self._kp_xy[self._kp_names.index(name)]
-        cam, s = self.camera, float(torch.exp(self.params.log_focal))
-        return torch.tensor([(float(u) - cam.cx) / (cam.fx * s), (float(v) - cam.cy) / (cam.fy * s), 1.0])
 
     def hinge_axis(self, out, joint: str, child: str) -> torch.Tensor:
         """(3,) the flexion axis of hinge ``joint`` (knee, elbow) in the camera frame: ⟂ the
