@@ -32,7 +32,6 @@ class FitInputs:
     part_keypoints: object | None = None  # keypoints read off the part labels (fitting.part_keypoints)
     parts_face_away: bool = False     # the parse shows hair and no face (fitting.part_keypoints.faces_away)
     head: np.ndarray | None = None    # (H, W) bool face and hair pixels of the person (None: no head labels)
-    others: np.ndarray | None = None  # (H, W) bool pixels of the other people: unknown to the fit (they may hide this one)
 
 
 def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instances: str | None = None,
@@ -57,18 +56,15 @@ def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instan
         elif person is not None and not 1 <= person <= inst.max():
             raise ValueError(f"{seg}: --person {person}: the label map splits into {int(inst.max())} people "
                              f"(1 the largest)")
-    chosen_person = others = None
+    chosen_person = None
     if inst is not None:
         present = np.unique(inst[inst > 0])
         pid = person if person is not None else (1 if split == "automatic" else None)
-        whole = lab
         lab = select_person(lab, inst, pid, seg)
         if pid is None:
             ids_, counts = np.unique(inst[inst > 0], return_counts=True)
             pid = int(ids_[np.argmax(counts)])
         chosen_person = {"id": int(pid), "of": len(present), "split": split}
-        others = (inst > 0) & (inst != pid) & (whole > 0)
-        others = others if others.any() else None
     else:
         lab = select_person(lab, None, None, seg)
     parts = keypoints_from_parts(np.where(lab > 0, ids, 0), lab, labels)
@@ -93,7 +89,7 @@ def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instan
         bad = [g for g in chosen if g not in ("upper", "lower")]
         if bad or not chosen:
             raise ValueError(f"--garments must be auto, upper, lower or upper,lower; got {garments!r}")
-    return FitInputs(lab, photo, kp, cam, init, chosen, seg, fmt, chosen_person, parts, away, head, others)
+    return FitInputs(lab, photo, kp, cam, init, chosen, seg, fmt, chosen_person, parts, away, head)
 
 
 def split_label_map(ids: np.ndarray, labels: np.ndarray, convention: str, keypoints: str | None = None) -> np.ndarray:
@@ -118,7 +114,6 @@ def build_fitter(inputs: FitInputs, config=None, body_spec: str = "anny", device
     from fitting.crop import person_crop, resample_window
     from fitting.fit import FitConfig, Fitter, default_camera
     from fitting.inputs import Keypoints
-    from fitting.labels import UNKNOWN
     from fitting.part_keypoints import keypoints_facing_away
 
     config = config or FitConfig()
@@ -133,9 +128,7 @@ def build_fitter(inputs: FitInputs, config=None, body_spec: str = "anny", device
         pose_prior, shape_prior = load_pose_prior(path=prior_file(config.pose_prior)), ShapePrior()
     full_cam = inputs.camera or default_camera(w, h)
     crop = person_crop(inputs.labels, config.crop_margin)
-    labels = inputs.labels if inputs.others is None else np.where(inputs.others & (inputs.labels == 0), UNKNOWN,
-                                                                    inputs.labels).astype(inputs.labels.dtype)
-    masks, known = resample_window(crop.labels(labels), config.resolution)
+    masks, known = resample_window(crop.labels(inputs.labels), config.resolution)
     sh, sw = known.shape
     cam = crop.camera(full_cam).resized(sw, sh)
     target = torch.from_numpy(masks)

@@ -5,7 +5,6 @@ import math
 import shutil
 import subprocess
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -149,32 +148,6 @@ def test_two_people_without_an_instance_map_are_split_and_selectable(tmp_path):
     Image.fromarray(single).save(path)
     assert np.array_equal(read_inputs(str(path), "cihp", person=1).labels, to_dig_labels(single, "cihp"))
 
-
-def test_the_other_people_are_unknown_to_a_fit(tmp_path):
-    """Fitting one person of a group, the pixels of the others are neither this person nor
-    background (they may hide this person): unknown to the fit's loss, with an instance map or
-    with the automatic split."""
-    from fitting.fit import FitConfig
-    from fitting.fit_command import build_fitter, read_inputs
-
-    lab = two_people()
-    path = tmp_path / "seg.png"
-    Image.fromarray(lab).save(path)
-    inst = np.zeros_like(lab)
-    inst[:, :45] = 1
-    inst[:, 45:] = 2
-    inst[lab == 0] = 0
-    Image.fromarray(inst).save(tmp_path / "inst.png")
-    for inputs in (read_inputs(str(path), "cihp", person=1), read_inputs(str(path), "cihp", instances=str(
-            tmp_path / "inst.png"), person=1)):
-        assert inputs.others is not None and not (inputs.others & (inputs.labels > 0)).any()
-        assert inputs.others.sum() > 100
-        fitter = build_fitter(replace(inputs, garments=[]), FitConfig(crop_margin=-1.0, resolution=120))[0]
-        known = fitter.known.numpy()  # the whole photo at its own size (no crop, no resampling)
-        assert known.shape == lab.shape
-        own = (inputs.labels > 0) & (inputs.labels != UNKNOWN)
-        assert (known[inputs.others] == 0).all() and (known[own] == 1).all()
-        assert (known[(lab == 0)] == 1).all()  # the background stays background
 
 def test_a_person_cut_by_the_border_keeps_the_legs(anny_body):
     """A body whose legs leave the frame (the label map holds it down to the hips) is fitted with
