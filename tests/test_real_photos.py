@@ -13,7 +13,7 @@ import torch
 from PIL import Image
 
 from fitting.camera import Camera
-from fitting.crop import Crop, person_crop
+from fitting.crop import person_crop
 from fitting.labels import BODY, LOWER, UNKNOWN, UPPER, decode_palette_colours, to_dig_labels, voc_palette
 
 ROOT = Path(__file__).resolve().parent.parent
