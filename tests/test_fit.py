@@ -623,8 +623,8 @@ def test_best_pose_space_keeps_the_better_branch(anny_body, one_drjit_thread):
 
 @pytest.mark.parametrize("winner,probe", [("angles", 3), ("latent", 3), ("latent", 6)],
                          ids=["angles", "latent", "latent-at-the-end"])
-def test_best_probe_resumes_the_chosen_branch(tmp_path, anny_body, tiny_weights, one_drjit_thread, monkeypatch,
-                                              winner, probe):
+def test_pose_choice_after_garment_iterations_resumes_the_chosen_branch(
+        tmp_path, anny_body, tiny_weights, one_drjit_thread, monkeypatch, winner, probe):
     """pose_space='best' with a garment: each branch runs its latent search and
     the garment iterations ``pose_choice`` names before the choice, and the chosen one resumes
     with its own Adam moments, step-size schedule, skinning cache and collider: the fit
