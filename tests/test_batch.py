@@ -5,6 +5,7 @@ folder / manifest listings read what they should.
 Module-level imports stay light: the local pool's spawned workers import this module
 to run :func:`crash_or_square`.
 """
+import html
 import json
 import os
 import shutil
@@ -126,6 +127,11 @@ def test_six_items_two_broken_then_resume(tmp_path, good_items, anny_body):
     assert set(again) == set("abcde") and {k: again[k] for k in "abcd"} == done
     assert again["e"]["run"] != done["a"]["run"] and len({m["run"] for m in done.values()}) == 1
     assert [json.loads(x)["item"] for x in (out / "failures.jsonl").read_text().splitlines()] == ["f"]
+    # the gallery: a thumbnail per fitted item, the failure listed with its reason
+    assert {p.stem for p in (out / "gallery").glob("*.jpg")} == set("abcde")
+    page = (out / "index.html").read_text()
+    reason = json.loads((out / "failures.jsonl").read_text().splitlines()[0])["error"]
+    assert page.count('src="gallery/') == 5 and html.escape(reason) in page
 
 
 def test_kill_9_then_rerun_loses_nothing_and_repeats_nothing(tmp_path, good_items):
