@@ -228,7 +228,8 @@ def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", d
     result.camera = Camera(full_cam.fx * s, full_cam.fy * s, full_cam.cx, full_cam.cy, w, h)
     result.seconds["total_s"] = time.perf_counter() - t0
     kp_error = keypoint_error(fitter, result, inputs.keypoints) if inputs.keypoints is not None else None
-    write_outputs(out, result, body_spec, fitter.body.faces, extra_params={"labels_input": inputs.source},
+    write_outputs(out, result, body_spec, fitter.body.faces, extra_params={"labels_input": inputs.source,
+                                                                     "joint_names": list(fitter.body.joint_names)},
                   extra_report={"render_resolution": [cam.width, cam.height], "crop": crop.to_dict(),
                                 "garments_fitted": inputs.garments, "labels_format": inputs.labels_format,
                                 "person": inputs.person, "keypoint_error_px": kp_error,

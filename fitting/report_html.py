@@ -131,16 +131,20 @@ def _rotvec_text(rv) -> str:
     return f"{math.degrees(angle):.1f}° about ({axis[0]:+.2f}, {axis[1]:+.2f}, {axis[2]:+.2f})"
 
 
-def pose_summary(pose) -> list[list[str]]:
+def pose_summary(pose, joint_names: list[str] | None = None) -> list[list[str]]:
     """Rows (what, value) summarising a pose of per-joint axis-angle vectors (J × 3, joint 0 the
-    root): the root's rotation, the joints' mean and largest rotation, the five most rotated."""
+    root): the root's rotation, the joints' mean and largest rotation, the five most rotated
+    (by name when ``joint_names`` has one per joint, else by index in the pose)."""
     p = np.asarray(pose, dtype=float).reshape(-1, 3)
     rows = [["joints", str(len(p))], ["root (camera frame)", _rotvec_text(p[0])]]
     if len(p) > 1:
         angles = np.degrees(np.linalg.norm(p[1:], axis=1))
         top = np.argsort(-angles)[:5]
+        named = joint_names is not None and len(joint_names) == len(p)
+        label = (lambda k: html.escape(str(joint_names[k + 1]))) if named else (lambda k: f"#{k + 1}")
         rows += [["joint rotation, mean / max", f"{angles.mean():.1f}° / {angles.max():.1f}°"],
-                 ["most rotated joints (index in the pose)", ", ".join(f"#{k + 1} {angles[k]:.0f}°" for k in top)]]
+                 [f"most rotated joints{'' if named else ' (index in the pose)'}",
+                  ", ".join(f"{label(k)} {angles[k]:.0f}°" for k in top)]]
     return rows
 
 
@@ -186,7 +190,7 @@ def _params_section(params: dict, report: dict) -> str:
     if betas:
         out.append(_table(["β"] + [str(i) for i in range(len(betas))], [["shape"] + [_num(b) for b in betas]]))
     if body.get("pose") is not None:
-        out.append(_table(["pose", ""], pose_summary(body["pose"]), left=2))
+        out.append(_table(["pose", ""], pose_summary(body["pose"], params.get("joint_names")), left=2))
     cam = params.get("camera") or {}
     if cam:
         fov = 2 * math.degrees(math.atan(cam["height"] / (2 * cam["fy"]))) if cam.get("fy") else None

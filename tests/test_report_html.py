@@ -98,6 +98,8 @@ def test_pose_summary():
     rows = dict(pose_summary(pose))
     assert rows["joints"] == "4" and rows["root (camera frame)"].startswith("180.0° about (+1.00, +0.00, +0.00)")
     assert rows["joint rotation, mean / max"] == "30.0° / 90.0°" and rows["most rotated joints (index in the pose)"].startswith("#2 90°")
+    named = dict(pose_summary(pose, ["Root", "Spine", "LeftArm", "Neck"]))  # params.json's joint_names
+    assert named["most rotated joints"].startswith("LeftArm 90°")
 
 
 def test_viewer_is_package_data():
