@@ -26,7 +26,6 @@ and resume with ``--resume``.
 """
 from __future__ import annotations
 
-import argparse
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -34,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from dig_models.files import atomic_json, atomic_torch_save
-from dig_models.lazy import no_grad
+from dig_models.lazy import RenamedFlag, no_grad
 from dig_models.train_sdf import DEFAULT_DATA, garment_check, train_sequences
 from dig_models.training import TrainLoop, seed_everything
 
@@ -483,7 +482,7 @@ def register_train(tsub) -> None:
         else:
             p.add_argument("--weights-file", default=None, help="w(x) file from `dig train weights` "
                                                                 "(default runs/weights_CLASS/CLASS_skinning.safetensors)")
-            p.add_argument("--blend", dest="weights_file", default=None, help=argparse.SUPPRESS)  # --weights-file
+            p.add_argument("--blend", dest="weights_file", default=None, action=RenamedFlag)  # --weights-file
             p.add_argument("--width", type=int, default=DisplacementTrainConfig.pose_width, help="Δx_θ hidden width")
             p.add_argument("--pose-freqs", type=int, default=DisplacementTrainConfig.pose_freqs,
                            help="positional-encoding frequencies of Δx_θ's point MLP (default %(default)s)")

@@ -318,18 +318,10 @@ def fit_config(iters: int | None = None, resolution: int = 256, seed: int = 0,
     return replace(cfg, **over)
 
 
-class _Renamed(argparse.Action):
-    """A flag's old spelling: stores its value under the new name and names the new spelling on stderr."""
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        import sys
-
-        print(f"dig: {option_string} is now --{self.dest.replace('_', '-')}", file=sys.stderr)
-        setattr(namespace, self.dest, values)
-
-
 def add_fit_config_flags(p) -> None:
     """The fit flags (:class:`FitFlags`), declared once for `dig fit`, `dig batch` and `dig eval real`."""
+    from dig_models.lazy import RenamedFlag
+
     p.add_argument("--iters", type=int, help="total iterations per fit (default: FitConfig.iters)")
     p.add_argument("--resolution", type=int, default=256, help="longest side of the rendered masks")
     p.add_argument("--seed", type=int, default=0, help="the render noise's seed")
@@ -346,8 +338,8 @@ def add_fit_config_flags(p) -> None:
                    help="with --pose-space best: keep the better branch after the body stage, or run both "
                         "branches to the end of the fit (garments included) and keep the better one, ~1.7x the "
                         "time (FitConfig.pose_choice; default: body)")
-    p.add_argument("--choose-after", dest="pose_choice", choices=("body", "end"), action=_Renamed,
-                   help=argparse.SUPPRESS)  # the old spelling of --pose-choice
+    p.add_argument("--choose-after", dest="pose_choice", choices=("body", "end"), action=RenamedFlag,
+                   default=None)  # the old spelling of --pose-choice
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="any FitConfig field (fitting/fit/config.py), e.g. --set part_keypoints=False; applied last")
     p.add_argument("--deterministic", action="store_true",

@@ -14,6 +14,7 @@ from pathlib import Path
 from urllib.parse import quote
 
 from dig_models.files import atomic_write
+from fitting.labels import DIG_CLASSES
 from fitting.report_html import REPORT_HTML
 
 THUMB_PX = 256  # the thumbnails' longer side
@@ -75,7 +76,7 @@ def _card(row: dict, classes) -> str:
             f'{"" if secs is None else f"{float(secs):.1f} s"}</div></div>')
 
 
-def gallery_html(rows: list[dict], classes=("body", "upper", "lower"), title: str = "dig batch") -> str:
+def gallery_html(rows: list[dict], classes=DIG_CLASSES, title: str = "dig batch") -> str:
     """The page of ``rows``: dicts with ``item``, ``status`` (``ok``, ``failed`` or ``pending``),
     ``iou`` ({class: IoU}), ``seconds``, ``error`` (a failure's line), ``thumbnail`` (False: none),
     ``report`` (True: the item has a ``report.html``)."""
@@ -103,7 +104,7 @@ def gallery_html(rows: list[dict], classes=("body", "upper", "lower"), title: st
     return "\n".join(parts)
 
 
-def write_gallery(out: str | Path, rows: list[dict], classes=("body", "upper", "lower")) -> None:
+def write_gallery(out: str | Path, rows: list[dict], classes=DIG_CLASSES) -> None:
     """``out/index.html`` of ``rows`` (:func:`gallery_html`), atomically; an ok item without a
     thumbnail gets one from ``out/<item>/overlay.png`` when that exists; an item with an
     ``out/<item>/report.html`` links to it."""

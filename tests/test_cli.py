@@ -91,6 +91,10 @@ def test_displacement_names_its_weights_file_and_still_takes_blend(capsys):
     for flag in ("--weights-file", "--blend"):
         args = build_parser().parse_args(["train", "displacement", "--garment", "upper", flag, "w.safetensors"])
         assert args.weights_file == "w.safetensors"
+        notice = capsys.readouterr().err
+        assert notice == ("dig: --blend is now --weights-file\n" if flag == "--blend" else "")
+    args = build_parser().parse_args(["fit", "--seg", "s.png", "--out", "o", "--choose-after", "end"])
+    assert args.pose_choice == "end" and capsys.readouterr().err == "dig: --choose-after is now --pose-choice\n"
     assert build_parser().parse_args(["train", "displacement", "--garment", "upper"]).weights_file is None
 
 
