@@ -1,7 +1,8 @@
-"""Procedural garments on the canonical body: t-shirt, long-sleeve shirt, tank top, trousers, shorts.
+"""Procedural garments on the canonical body: t-shirt, long-sleeve shirt, tank top, trousers, shorts,
+skirt and dress.
 
-A garment is built in the canonical space (mean Anny body, β = 0, canonical A-pose; y up, facing
-+z, metres, pelvis at the origin) in four steps:
+A t-shirt, long sleeve, tank top, pair of trousers or shorts is built in the canonical space (mean
+Anny body, β = 0, canonical A-pose; y up, facing +z, metres, pelvis at the origin) in four steps:
 
 1. **Offset shell.** The unsigned distance D(x) to the part of the body the garment covers (torso
    and arms for upper garments, torso and legs for lower ones; head, hands and feet left out so the
@@ -17,6 +18,13 @@ A garment is built in the canonical space (mean Anny body, β = 0, canonical A-p
 4. **Outside the body.** Any vertex closer than ``min_gap`` to the full body is pushed out along the
    distance gradient; the result is checked (interpenetration 0 %).
 
+Skirts are no offset shell of the legs (that would be a pair of trousers): a skirt is a lofted tube
+of its own from the waist down (:func:`skirt_profile`). Its cross-section at each height is the
+convex hull of the body's torso-and-legs slab there, which bridges the legs as cloth does, held
+at its widest going down (cloth falls from the hips), eased and flared with the distance below
+the hip. A dress is the bodice of an upper garment (its shell and cut, the hem at the waist seam)
+with such a skirt lofted from its hem loop, remeshed as one surface.
+
 Everything is driven by :class:`GarmentParams`, sampled reproducibly from a seed.
 """
 from __future__ import annotations
@@ -30,11 +38,23 @@ import numpy as np
 FAMILIES: dict[str, str] = {
     "tshirt": "upper", "longsleeve": "upper", "tank": "upper",
     "trousers": "lower", "shorts": "lower",
+    "skirt": "lower", "dress": "dress",
 }
+# the families the default data sets cycle through (generate_set, `dig data make`), as before
+# skirts and dresses existed; SKIRT_FAMILIES and DRESS_FAMILIES are asked for by name
 UPPER_FAMILIES = ("tshirt", "longsleeve", "tank")
 LOWER_FAMILIES = ("trousers", "shorts")
-# Openings per family: neck, 2 sleeves (or arm holes), hem | waist, 2 legs.
-EXPECTED_LOOPS: dict[str, int] = {"tshirt": 4, "longsleeve": 4, "tank": 4, "trousers": 3, "shorts": 3}
+SKIRT_FAMILIES = ("skirt",)
+DRESS_FAMILIES = ("dress",)
+# Openings per family: neck, 2 sleeves (or arm holes), hem | waist, 2 legs | waist, hem.
+EXPECTED_LOOPS: dict[str, int] = {"tshirt": 4, "longsleeve": 4, "tank": 4, "trousers": 3, "shorts": 3,
+                                  "skirt": 2, "dress": 4}
+# sample_params' rng stream per family: the first five are the indices they had in sorted(FAMILIES)
+# before skirts and dresses, so every existing seed still draws the same garment
+_STREAMS: dict[str, int] = {"longsleeve": 0, "shorts": 1, "tank": 2, "trousers": 3, "tshirt": 4,
+                            "skirt": 5, "dress": 6}
+# GarmentParams fields only skirts and dresses use; params_to_json leaves them out for the others
+_SKIRT_FIELDS = ("flare", "skirt_length", "waist_band", "bodice")
 
 _HEAD = ("Neck1", "Head")
 _HANDS = ("LeftHand", "LThumb", "LeftFingerBase", "LeftHandFinger1",
@@ -58,6 +78,13 @@ class GarmentParams:
         leg_length: lower only; 0 = shortest, 1 = longest leg of the family.
         gap: base distance of the cloth from the skin in metres.
         seed: the seed the parameters were drawn with (-1 when set by hand).
+        flare: skirt and dress; 0 = pencil (follows the legs' hull), 0.15 = straight (falls from
+            the hips), up to 0.6 A-line, 1 = flared (the hem widens with the distance below the hip).
+        skirt_length: skirt: hem from mini (0, mid-thigh) to ankle (1); dress: knee (0) to ankle (1).
+        waist_band: skirt only; the fitted band at the top, 0 = 2 cm to 1 = 6 cm high.
+        bodice: dress only; the upper family whose neck and sleeves the bodice has: 'tank'
+            (sleeveless), 'tshirt' (short sleeves) or 'longsleeve'. ``waist_height`` places the
+            dress's waist seam, ``looseness`` eases bodice and skirt alike.
     """
 
     family: str
@@ -69,16 +96,23 @@ class GarmentParams:
     leg_length: float = 0.5
     gap: float = 0.012
     seed: int = -1
+    flare: float = 0.3
+    skirt_length: float = 0.5
+    waist_band: float = 0.5
+    bodice: str = "tank"
 
     def __post_init__(self):
         if self.family not in FAMILIES:
             raise ValueError(f"unknown garment family {self.family!r}; expected one of {sorted(FAMILIES)}")
         if not 0.0 <= self.looseness <= 0.05:
             raise ValueError(f"looseness must be in [0, 0.05] m, got {self.looseness}")
-        for name in ("sleeve_length", "torso_length", "neckline", "waist_height", "leg_length"):
+        for name in ("sleeve_length", "torso_length", "neckline", "waist_height", "leg_length", "flare",
+                     "skirt_length", "waist_band"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {v}")
+        if self.bodice not in UPPER_FAMILIES:
+            raise ValueError(f"bodice must be one of {UPPER_FAMILIES}, got {self.bodice!r}")
 
     @property
     def garment_class(self) -> str:
@@ -86,12 +120,17 @@ class GarmentParams:
 
 
 def sample_params(family: str, seed: int) -> GarmentParams:
-    """Draw a garment of ``family`` reproducibly from ``seed``."""
-    rng = np.random.default_rng([seed, sorted(FAMILIES).index(family)] if family in FAMILIES else seed)
+    """Draw a garment of ``family`` reproducibly from ``seed`` (each family its own rng stream)."""
+    rng = np.random.default_rng([seed, _STREAMS[family]] if family in _STREAMS else seed)
     u = rng.uniform(size=6)
+    extra = {}
+    if family in SKIRT_FAMILIES + DRESS_FAMILIES:  # drawn after the six, so those keep their meaning
+        w = rng.uniform(size=4)
+        extra = dict(flare=float(w[0]), skirt_length=float(w[1]), waist_band=float(w[2]),
+                     bodice=UPPER_FAMILIES[min(int(3 * w[3]), 2)])
     return GarmentParams(family=family, looseness=float(0.035 * u[0]), sleeve_length=float(u[1]),
                          torso_length=float(u[2]), neckline=float(u[3]), waist_height=float(u[4]),
-                         leg_length=float(u[5]), seed=int(seed))
+                         leg_length=float(u[5]), seed=int(seed), **extra)
 
 
 @dataclass(frozen=True)
@@ -105,6 +144,11 @@ class GeneratorConfig:
             vertices (clamped to ``edge_range``), which keeps every garment at a similar simulation cost.
         min_gap: every garment vertex ends at least this far outside the body (m).
         remesh_iterations: Botsch–Kobbelt iterations per remeshing pass.
+        skirt_max_radius: a skirt's (or dress's) flare levels off this far (m) from its axis, so
+            the widest hem stays inside the lower class's canonical cube (half-side 0.62 m, less
+            the SDF preprocessing's margin).
+        skirt_min_edge: the shortest edge a skirt's or dress's final pass may take to reach
+            ``target_vertices`` (a mini skirt's area asks for less than ``edge_range``'s floor).
     """
 
     grid_step: float = 0.008
@@ -113,6 +157,8 @@ class GeneratorConfig:
     edge_range: tuple[float, float] = (0.010, 0.020)
     min_gap: float = 0.004
     remesh_iterations: int = 8
+    skirt_max_radius: float = 0.55
+    skirt_min_edge: float = 0.006
 
 
 @dataclass
@@ -268,28 +314,41 @@ def _limb(p: np.ndarray, a: np.ndarray, b: np.ndarray, length: float, radius: fl
     return np.minimum(t - length, radius - r)
 
 
+def _upper_fields(p: np.ndarray, params: GarmentParams, body: CanonicalBody, style: str, hem: float) -> list:
+    """Cut fields of an upper garment (or a dress's bodice) of family ``style`` with its hem at y = ``hem``."""
+    J = body.joints
+    neck = J["Neck"]
+    collar = p[:, 1] - (neck[1] + 0.035)                       # above the base of the neck
+    n = params.neckline                                          # scoop at the front of the neck
+    rad = np.array([0.075 + 0.03 * n, 0.03 + 0.11 * n, 0.12])
+    c = np.array([neck[0], neck[1] + 0.02, neck[2] + 0.06])
+    scoop = 1.0 - np.linalg.norm((p - c) / rad, axis=1)
+    fields = [collar, 0.05 * scoop, hem - p[:, 1]]
+    for side in ("Left", "Right"):
+        sh, el, wr = J[f"{side}Arm"], J[f"{side}ForeArm"], J[f"{side}Hand"]
+        if style == "tshirt":
+            fields.append(_limb(p, sh, el, 0.11 + 0.10 * params.sleeve_length, 0.125))
+        elif style == "longsleeve":
+            fields.append(_limb(p, el, wr, 0.09 + 0.06 * params.sleeve_length, 0.13))
+        else:  # tank top: arm hole around the shoulder
+            fields.append(_limb(p, sh, el, -0.01 + 0.03 * params.sleeve_length, 0.135))
+    return fields
+
+
 def cut_field(p: np.ndarray, params: GarmentParams, body: CanonicalBody) -> np.ndarray:
-    """(N,) cut field at points p (N, 3): positive where the garment has no cloth."""
+    """(N,) cut field at points p (N, 3): positive where the garment has no cloth.
+
+    A dress's field is its bodice's (hem at the waist seam); a skirt is lofted, not cut.
+    """
     J = body.joints
     fields = []
     if params.garment_class == "upper":
-        neck = J["Neck"]
-        collar = p[:, 1] - (neck[1] + 0.035)                       # above the base of the neck
-        n = params.neckline                                          # scoop at the front of the neck
-        rad = np.array([0.075 + 0.03 * n, 0.03 + 0.11 * n, 0.12])
-        c = np.array([neck[0], neck[1] + 0.02, neck[2] + 0.06])
-        scoop = 1.0 - np.linalg.norm((p - c) / rad, axis=1)
-        fields += [collar, 0.05 * scoop]
-        hem_y = 0.12 - 0.15 * params.torso_length                  # hem between the navel and the hips
-        fields.append(hem_y - p[:, 1])
-        for side in ("Left", "Right"):
-            sh, el, wr = J[f"{side}Arm"], J[f"{side}ForeArm"], J[f"{side}Hand"]
-            if params.family == "tshirt":
-                fields.append(_limb(p, sh, el, 0.11 + 0.10 * params.sleeve_length, 0.125))
-            elif params.family == "longsleeve":
-                fields.append(_limb(p, el, wr, 0.09 + 0.06 * params.sleeve_length, 0.13))
-            else:  # tank top: arm hole around the shoulder
-                fields.append(_limb(p, sh, el, -0.01 + 0.03 * params.sleeve_length, 0.135))
+        # hem between the navel and the hips
+        fields = _upper_fields(p, params, body, params.family, 0.12 - 0.15 * params.torso_length)
+    elif params.garment_class == "dress":
+        fields = _upper_fields(p, params, body, params.bodice, waist_seam_y(params, body))
+    elif params.family in SKIRT_FAMILIES:
+        raise ValueError("a skirt has no cut field: it is lofted between its waist and hem (skirt_profile)")
     else:
         waist_y = 0.03 + 0.13 * params.waist_height
         fields.append(p[:, 1] - waist_y)
@@ -305,12 +364,13 @@ def cut_field(p: np.ndarray, params: GarmentParams, body: CanonicalBody) -> np.n
 # --------------------------------------------------------------------------- the generator
 
 def _offset_shell(params: GarmentParams, body: CanonicalBody, cfg: GeneratorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The closed offset shell of the covered body part (a dress: its bodice's, torso and arms)."""
     from skimage.measure import marching_cubes
 
     from dig_models.geometry.mesh_queries import MeshQuery
 
     level = params.gap + params.looseness
-    if params.garment_class == "upper":
+    if params.garment_class in ("upper", "dress"):
         faces = body.part_faces(_HEAD + _HANDS + _LEGS)
         lo, hi = np.array([-0.62, -0.15, -0.25]), np.array([0.62, 0.70, 0.35])
     else:
@@ -342,6 +402,214 @@ def _push_outside(v: np.ndarray, body_query, min_gap: float, rounds: int = 5) ->
     return v
 
 
+# --------------------------------------------------------------------------- skirts and dresses
+
+def _mean_y(body: CanonicalBody, *names: str) -> float:
+    return float(np.mean([body.joints[n][1] for n in names]))
+
+
+def waist_y(params: GarmentParams, body: CanonicalBody) -> float:
+    """Height of a skirt's waist: between the pelvis and the spine joint, low rise (0) to high (1).
+
+    On the mean body y ∈ [0.03, 0.16] m, the trousers' range; relative to the joints so that it
+    follows a shaped body."""
+    hips, spine = _mean_y(body, "Hips"), _mean_y(body, "Spine")
+    return hips + (spine - hips) * (0.15 + 0.6 * params.waist_height)
+
+
+def waist_seam_y(params: GarmentParams, body: CanonicalBody) -> float:
+    """Height of a dress's waist seam, where the bodice's hem meets the skirt (mean body
+    y ∈ [0.05, 0.12] m): below the wrists, so the bodice's hem cut crosses the torso alone."""
+    hips, spine = _mean_y(body, "Hips"), _mean_y(body, "Spine")
+    return hips + (spine - hips) * (0.25 + 0.3 * params.waist_height)
+
+
+def hem_y(params: GarmentParams, body: CanonicalBody) -> float:
+    """Height of a skirt's or dress's hem: ``skirt_length`` from mini (a skirt; 45 % of the way
+    from hip to knee) or the knee (a dress) down to 8 cm above the ankle joint."""
+    hip = _mean_y(body, "LeftUpLeg", "RightUpLeg")
+    knee = _mean_y(body, "LeftLeg", "RightLeg")
+    ankle = _mean_y(body, "LeftFoot", "RightFoot") + 0.08
+    top = hip + 0.45 * (knee - hip) if params.family in SKIRT_FAMILIES else knee
+    return top + (ankle - top) * params.skirt_length
+
+
+def _smoothstep(t):
+    t = np.clip(t, 0.0, 1.0)
+    return t * t * (3 - 2 * t)
+
+
+def _hull_radius(points: np.ndarray, thetas: np.ndarray) -> np.ndarray:
+    """(T,) distance from the origin to the boundary of the 2D convex hull of ``points`` (P, 2)
+    along each direction (cos θ, sin θ); the origin must lie inside the hull."""
+    from scipy.spatial import ConvexHull
+
+    eq = ConvexHull(points).equations  # n·p + c ≤ 0 inside
+    if (eq[:, 2] >= 0).any():
+        raise RuntimeError("the skirt's axis lies outside the body's cross-section")
+    u = np.stack([np.cos(thetas), np.sin(thetas)], 1)
+    nu = u @ eq[:, :2].T  # (T, E)
+    with np.errstate(divide="ignore"):
+        t = np.where(nu > 1e-12, -eq[None, :, 2] / nu, np.inf)
+    return t.min(1)
+
+
+def _circular_filter(a: np.ndarray, half: int, op) -> np.ndarray:
+    """``op`` (np.max or np.mean) over a window of 2·half + 1 bins along the last (periodic) axis."""
+    return op(np.stack([np.roll(a, k, axis=-1) for k in range(-half, half + 1)]), axis=0)
+
+
+def _row_filter(a: np.ndarray, half: int, op) -> np.ndarray:
+    """``op`` over a window of 2·half + 1 rows along the first axis, clamped at the ends."""
+    n = len(a)
+    idx = np.clip(np.arange(n)[:, None] + np.arange(-half, half + 1)[None], 0, n - 1)
+    return op(a[idx], axis=1)
+
+
+@dataclass
+class SkirtProfile:
+    """A skirt's surface of revolution-like shape: radius around a vertical axis per height and angle.
+
+    Attributes:
+        ys: (K,) heights from the top (waist or waist seam) down to the hem, metres.
+        thetas: (T,) angles in [0, 2π); a point at angle θ lies at axis + r·(cos θ, sin θ) in (x, z).
+        radius: (K, T) the cloth's distance from the axis.
+        axis: (2,) the vertical axis' (x, z).
+        body_radius: (K, T) radius of the body's cross-section there (the dilated hull of torso and
+            legs) that the cloth encloses.
+    """
+
+    ys: np.ndarray
+    thetas: np.ndarray
+    radius: np.ndarray
+    axis: np.ndarray
+    body_radius: np.ndarray
+
+    def radius_at(self, k: int, theta: np.ndarray) -> np.ndarray:
+        """(M,) radius of row ``k`` at angles ``theta`` (M,), periodic linear interpolation."""
+        t = np.concatenate([self.thetas, [self.thetas[0] + 2 * np.pi]])
+        r = np.concatenate([self.radius[k], self.radius[k, :1]])
+        return np.interp(np.mod(theta, 2 * np.pi), t, r)
+
+    def points(self, k: int, theta: np.ndarray) -> np.ndarray:
+        """(M, 3) the cloth's points of row ``k`` at angles ``theta``."""
+        r = self.radius_at(k, theta)
+        return np.stack([self.axis[0] + r * np.cos(theta), np.full_like(r, self.ys[k]),
+                         self.axis[1] + r * np.sin(theta)], 1)
+
+
+def skirt_profile(params: GarmentParams, body: CanonicalBody, y_top: float, y_hem: float,
+                  cfg: "GeneratorConfig") -> SkirtProfile:
+    """The cross-sections of a skirt (or a dress's skirt) from ``y_top`` down to ``y_hem``.
+
+    At each height the body's torso-and-legs slab (arms, hands, head and feet left out) gives a
+    convex hull, dilated by ±1.5 cm in height so the cloth clears the slopes above and below. The
+    pencil profile (``flare`` 0) follows that hull; from ``flare`` 0.15 on the hull is held at its
+    widest going down, as cloth falls from the hips. Then ``gap`` plus the ease (``looseness``;
+    none in a skirt's waist band, blended in over 3 cm below it) and the flare, extra radius
+    (0.35·d + 0.35·d²)·(flare − 0.15)/0.85 at d metres below the hip, softly capped so the cloth
+    stays within ``cfg.skirt_max_radius`` of the axis (the lower class's canonical cube).
+    """
+    J = body.joints
+    exclude = _ARMS + _HEAD + _FEET + ("LeftShoulder", "RightShoulder")
+    w_ex = body.weights[:, [body.joint_names.index(n) for n in exclude]].sum(1)
+    pts = body.vertices[w_ex < 0.5]
+    dy = cfg.edge_length
+    ys = np.linspace(y_top, y_hem, max(int(np.ceil((y_top - y_hem) / dy)) + 1, 3))
+    hip = _mean_y(body, "LeftUpLeg", "RightUpLeg")
+    knee = _mean_y(body, "LeftLeg", "RightLeg")
+    y_flare = hip - 0.15 * (hip - knee)  # the widest of the hips, where a skirt starts to flare
+    slab = pts[np.abs(pts[:, 1] - hip) < 0.02]
+    # the axis: between the hip joints, halfway between the front and the back of the hips
+    axis = np.array([0.5 * (J["LeftUpLeg"][0] + J["RightUpLeg"][0]), slab[:, 2].min() + 0.5 * np.ptp(slab[:, 2])])
+    thetas = np.linspace(0, 2 * np.pi, 180, endpoint=False)
+    half_slab = 0.5 * abs(ys[1] - ys[0]) + 0.01
+    H = np.zeros((len(ys), len(thetas)))
+    for k, y in enumerate(ys):
+        sel = pts[np.abs(pts[:, 1] - y) < half_slab][:, [0, 2]] - axis
+        if len(sel) < 8:
+            raise RuntimeError(f"no body cross-section at y = {y:.3f} m for the skirt")
+        H[k] = _hull_radius(sel, thetas)
+    rows = int(np.ceil(0.015 / abs(ys[1] - ys[0])))
+    H = _row_filter(_circular_filter(_row_filter(H, rows, np.max), 2, np.max), 1, np.mean)
+    H = _circular_filter(H, 2, np.mean)
+    hanging = np.maximum.accumulate(H, axis=0)
+    base = H + min(params.flare / 0.15, 1.0) * (hanging - H)
+    if params.family in SKIRT_FAMILIES:
+        band = 0.02 + 0.04 * params.waist_band
+        ease = params.looseness * _smoothstep((y_top - band - ys) / 0.03)
+    else:
+        ease = np.full_like(ys, params.looseness)
+    r0 = base + params.gap + ease[:, None]
+    d = np.maximum(y_flare - ys, 0.0)[:, None]
+    extra = max(params.flare - 0.15, 0.0) / 0.85 * (0.35 * d + 0.35 * d * d) * np.ones_like(r0)
+    room = np.maximum(cfg.skirt_max_radius - r0, 0.0)
+    k = 0.02  # soft minimum: the hem's width levels off instead of kinking at the cap
+    soft = -k * np.logaddexp(-extra / k, -room / k)
+    return SkirtProfile(ys=ys, thetas=thetas, radius=r0 + np.maximum(soft, 0.0), axis=axis, body_radius=H)
+
+
+def _strip_faces(idx: np.ndarray) -> np.ndarray:
+    """Triangles joining consecutive rows of an index grid (K, M), each row a closed ring."""
+    a, b = idx[:-1], np.roll(idx[:-1], -1, axis=1)
+    c, d = np.roll(idx[1:], -1, axis=1), idx[1:]
+    return np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+
+
+def _orient_outward(v: np.ndarray, f: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """``f`` (a lofted tube around the vertical axis at (x, z) = ``axis``), flipped if it faces the axis."""
+    tri = v[f]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    radial = tri.mean(1) - np.array([axis[0], 0.0, axis[1]])
+    radial[:, 1] = 0.0
+    return f if np.einsum("ij,ij->i", n, radial).mean() > 0 else f[:, ::-1].copy()
+
+
+def _skirt_mesh(params: GarmentParams, body: CanonicalBody, cfg: "GeneratorConfig") -> tuple[np.ndarray, np.ndarray]:
+    """A skirt lofted from the waist to the hem: rows of the profile at even angles, open at both ends."""
+    prof = skirt_profile(params, body, waist_y(params, body), hem_y(params, body), cfg)
+    m = int(np.ceil(2 * np.pi * prof.radius.mean() / cfg.edge_length))
+    theta = np.linspace(0, 2 * np.pi, m, endpoint=False)
+    v = np.concatenate([prof.points(k, theta) for k in range(len(prof.ys))])
+    f = _strip_faces(np.arange(len(v)).reshape(len(prof.ys), m))
+    return v, _orient_outward(v, f, prof.axis)
+
+
+def _dress_mesh(params: GarmentParams, body: CanonicalBody, cfg: "GeneratorConfig") -> tuple[np.ndarray, np.ndarray]:
+    """A dress: the bodice (upper shell, cut at neck, sleeves and the waist seam) with a skirt lofted
+    from its hem loop, so bodice and skirt share the seam's vertices: one surface."""
+    v, f = _offset_shell(params, body, cfg)
+    v, f = _remesh(v, f, cfg.edge_length, cfg.remesh_iterations)
+    v, f = _cut(v, f, cut_field(v, params, body), snap=0.2 * cfg.edge_length)
+    v, f = _largest_component(v, f)
+    seam_y = waist_seam_y(params, body)
+    loops = boundary_loops(f)
+    seam = min(loops, key=lambda lp: abs(v[lp, 1].mean() - seam_y))
+    if np.abs(v[seam, 1] - seam_y).max() > 0.5 * cfg.edge_length:  # _cut's snapping moves it by mm
+        raise RuntimeError(f"dress {params}: the bodice's hem is not the waist seam at y = {seam_y:.3f}")
+    prof = skirt_profile(params, body, seam_y, hem_y(params, body), cfg)
+    rel = v[seam][:, [0, 2]] - prof.axis
+    theta = np.arctan2(rel[:, 1], rel[:, 0])
+    order = np.argsort(theta)
+    # the seam must go once around the axis: its loop order is its angular order (either way round)
+    steps = np.diff(np.concatenate([order, order[:1]])) % len(seam)
+    if not ((steps == 1).all() or (steps == len(seam) - 1).all()):
+        raise RuntimeError(f"dress {params}: the waist seam is not star-shaped around the skirt's axis")
+    theta, r_seam = theta[order], np.linalg.norm(rel[order], axis=1)
+    rows, idx = [], [seam[order]]
+    for k in range(1, len(prof.ys)):
+        # from the seam's own radius to the skirt's profile over the first 4 cm
+        w = _smoothstep((seam_y - prof.ys[k]) / 0.04)
+        r = r_seam + w * (prof.radius_at(k, theta) - r_seam)
+        rows.append(np.stack([prof.axis[0] + r * np.cos(theta), np.full_like(r, prof.ys[k]),
+                              prof.axis[1] + r * np.sin(theta)], 1))
+        idx.append(len(v) + (k - 1) * len(theta) + np.arange(len(theta)))
+    skirt_f = _strip_faces(np.stack(idx))
+    v = np.concatenate([v] + rows)
+    skirt_f = _orient_outward(v, skirt_f, prof.axis)
+    return v, np.concatenate([f, skirt_f])
+
+
 def make_garment(params: GarmentParams, cfg: GeneratorConfig = GeneratorConfig(),
                  body: CanonicalBody | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Build one garment on the canonical body.
@@ -354,14 +622,23 @@ def make_garment(params: GarmentParams, cfg: GeneratorConfig = GeneratorConfig()
     from dig_models.geometry.mesh_queries import MeshQuery
 
     body = body or canonical_body()
-    v, f = _offset_shell(params, body, cfg)
-    v, f = _remesh(v, f, cfg.edge_length, cfg.remesh_iterations)
-    v, f = _cut(v, f, cut_field(v, params, body), snap=0.2 * cfg.edge_length)
-    v, f = _largest_component(v, f)
+    if params.family in SKIRT_FAMILIES + DRESS_FAMILIES:
+        v, f = (_skirt_mesh if params.family in SKIRT_FAMILIES else _dress_mesh)(params, body, cfg)
+        v, f = _remesh(v, f, cfg.edge_length, cfg.remesh_iterations)
+    else:
+        v, f = _offset_shell(params, body, cfg)
+        v, f = _remesh(v, f, cfg.edge_length, cfg.remesh_iterations)
+        v, f = _cut(v, f, cut_field(v, params, body), snap=0.2 * cfg.edge_length)
+        v, f = _largest_component(v, f)
     area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum()
     # an equilateral mesh of edge h has about area / (√3/2 · h²) vertices
     h = float(np.clip(np.sqrt(area / (0.866 * cfg.target_vertices)), *cfg.edge_range))
     v, f = _remesh(v, f, h, cfg.remesh_iterations)
+    if params.family in SKIRT_FAMILIES + DRESS_FAMILIES and len(v) < 0.9 * cfg.target_vertices:
+        # a mini skirt is smaller than any other garment: below edge_range's floor, one more pass
+        # at the edge length that the count measured says gives target_vertices
+        h2 = max(h * np.sqrt(len(v) / cfg.target_vertices), cfg.skirt_min_edge)
+        v, f = _remesh(v, f, h2, cfg.remesh_iterations)
     full = MeshQuery(body.vertices, body.faces)
     v = _push_outside(v, full, cfg.min_gap)
     loops = boundary_loops(f)
@@ -375,13 +652,16 @@ def make_garment(params: GarmentParams, cfg: GeneratorConfig = GeneratorConfig()
 def belt_vertices(vertices: np.ndarray, faces: np.ndarray, params: GarmentParams, height: float = 0.02) -> np.ndarray:
     """(N,) bool: the band of a garment that the drape moves with the body instead of simulating.
 
-    Lower garments: the waist band (top ``height`` metres) — trousers stay up because an elastic or
-    a belt grips the waist. Upper garments: the collar (within ``height`` of the neck opening, the
-    boundary loop highest up) — without it a loose top slides off the shoulders once the arms move,
-    because the mesh-collider contact cannot hold a garment that a limb crosses quickly.
+    Lower garments: the waist band (top ``height`` metres; a skirt's whole fitted band when it is
+    higher) — trousers and skirts stay up because an elastic or a belt grips the waist. Upper
+    garments and dresses: the collar (within ``height`` of the neck opening, the boundary loop
+    highest up) — without it a loose top slides off the shoulders once the arms move, because the
+    mesh-collider contact cannot hold a garment that a limb crosses quickly.
     """
     v = np.asarray(vertices)
     if params.garment_class == "lower":
+        if params.family in SKIRT_FAMILIES:
+            height = max(height, 0.02 + 0.04 * params.waist_band)
         return v[:, 1] > v[:, 1].max() - height
     from scipy.spatial import cKDTree
 
@@ -397,7 +677,13 @@ def generate_set(n: int, seed: int, families: tuple[str, ...] = UPPER_FAMILIES +
 
 
 def params_to_json(params: GarmentParams) -> dict:
-    return {**asdict(params), "class": params.garment_class}
+    """The parameters and class as JSON; a family other than a skirt or dress is written without
+    the skirt fields, as it was before they existed."""
+    d = asdict(params)
+    if params.family not in SKIRT_FAMILIES + DRESS_FAMILIES:
+        for k in _SKIRT_FIELDS:
+            d.pop(k)
+    return {**d, "class": params.garment_class}
 
 
 def params_from_json(d: dict) -> GarmentParams:

@@ -17,7 +17,7 @@ def query(body):
     return MeshQuery(body.vertices, body.faces)
 
 
-@pytest.mark.parametrize("family", sorted(G.FAMILIES))
+@pytest.mark.parametrize("family", G.UPPER_FAMILIES + G.LOWER_FAMILIES)  # skirts, dresses: test_skirts_dresses.py
 def test_family_openings_outside_and_even(family, body, query):
     params = G.sample_params(family, 3)
     v, f = G.make_garment(params, body=body)
@@ -73,6 +73,6 @@ def test_cut_keeps_exact_level_set():
 
 def test_bad_params_raise():
     with pytest.raises(ValueError, match="family"):
-        G.GarmentParams(family="dress")
+        G.GarmentParams(family="gown")
     with pytest.raises(ValueError, match="neckline"):
         G.GarmentParams(family="tshirt", neckline=1.5)
