@@ -32,6 +32,7 @@ class FitInputs:
     part_keypoints: object | None = None  # keypoints read off the part labels (fitting.part_keypoints)
     parts_face_away: bool = False     # the parse shows hair and no face (fitting.part_keypoints.faces_away)
     head: np.ndarray | None = None    # (H, W) bool face and hair pixels of the person (None: no head labels)
+    part_regions: dict | None = None  # {region: (N, 2) pixels} of the person's part labels (fitting.part_keypoints)
 
 
 def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instances: str | None = None,
@@ -42,7 +43,7 @@ def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instan
     from fitting.inputs import (Keypoints, garments_present, load_body_init, load_instances, load_keypoints,
                                 load_label_ids, load_photo, select_person)
     from fitting.labels import HEAD_IDS, to_dig_labels
-    from fitting.part_keypoints import faces_away, keypoints_from_parts
+    from fitting.part_keypoints import faces_away, keypoints_from_parts, part_regions
 
     ids, fmt = load_label_ids(seg, labels)
     lab = to_dig_labels(ids, labels, source=seg)
@@ -89,7 +90,10 @@ def read_inputs(seg: str, labels: str = "cihp", image: str | None = None, instan
         bad = [g for g in chosen if g not in ("upper", "lower")]
         if bad or not chosen:
             raise ValueError(f"--garments must be auto, upper, lower or upper,lower; got {garments!r}")
-    return FitInputs(lab, photo, kp, cam, init, chosen, seg, fmt, chosen_person, parts, away, head)
+    regions = part_regions(np.where(lab > 0, ids, 0), lab, labels)
+    if away:  # seen from behind, the "face" is an ear or the neck's edge: not where the face is
+        regions.pop("head", None)
+    return FitInputs(lab, photo, kp, cam, init, chosen, seg, fmt, chosen_person, parts, away, head, regions or None)
 
 
 def split_label_map(ids: np.ndarray, labels: np.ndarray, convention: str, keypoints: str | None = None) -> np.ndarray:
@@ -144,9 +148,12 @@ def build_fitter(inputs: FitInputs, config=None, body_spec: str = "anny", device
     if inputs.head is not None and inputs.head.any():
         head = torch.from_numpy(resample_window(crop.labels(inputs.head.astype(np.uint8)), config.resolution)[0][..., 0]
                                 > 0.5)  # label 1 is channel 0 of the masks
+    regions = None
+    if inputs.part_regions:
+        regions = {k: crop.to_crop_pixels(xy, sw, sh) for k, xy in inputs.part_regions.items()}
     fitter = Fitter(body, garment_models, target, cam, config, pose_prior, shape_prior, kp, inputs.body_init,
                     optimise_focal=inputs.camera is None, device=device, progress=progress,
-                    known=torch.from_numpy(known), facing_away=away, head=head)
+                    known=torch.from_numpy(known), facing_away=away, head=head, part_regions=regions)
     return fitter, cam, full_cam, crop
 
 
@@ -236,6 +243,8 @@ def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", d
                                 "keypoints_from": "file" if inputs.keypoints is not None else
                                 ("part labels" if config.part_keypoints and inputs.part_keypoints is not None else None),
                                 "facing_away": bool(fitter.facing_away),
+                                "part_regions": {k: int(len(xy)) for k, xy in (inputs.part_regions or {}).items()}
+                                if config.w_parts > 0 else {},
                                 "fit": "placed" if place_only else "fitted", "skinning": skinning,
                                 "config": {k: v for k, v in vars(config).items()}},
                   photo=inputs.photo, image_size=(w, h), crop=crop)

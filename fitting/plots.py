@@ -7,12 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
-from fitting.fit import STAGES
+from fitting.fit import DATA_TERMS, STAGES
 
-SIZE_PX = (900, 500)
+SIZE_PX = (900, 500)  # DATA_TERMS are drawn solid; the priors and penalties dashed
 DPI = 100
 NOT_TERMS = ("stage", "iteration")
-DATA_TERMS = ("silhouette", "iou", "keypoints")  # drawn solid; the priors and penalties dashed
 OTHER_COLOUR = (0.45, 0.45, 0.45)  # an IoU class without a colour of its own (``person``)
 
 

@@ -715,3 +715,45 @@ def test_latent_candidates_per_family_are_the_family_clusters():
     cands = candidate_latents(gm, per_family=2)
     assert candidate_names(gm, per_family=2) == ["mean", "a", "b", "a.0", "a.1"]
     assert sorted(round(float(c[0]), 4) for c in cands[3:]) == [-1.0, 1.0]
+
+
+def test_part_term_raises_an_arm_the_silhouette_alone_leaves_down(anny_body):
+    """A raised left arm, the trunk placed and the arm starting in the rest pose: its hand's
+    part region pulls the hand up to it in the body stage; with w_parts 0 the same iterations
+    leave it more than twice as far (the silhouette's gradient reaches the arm only along its edges). The
+    part term enters from the body stage on."""
+    from fitting.labels import to_dig_labels
+    from fitting.part_keypoints import part_regions
+    from fitting.synthetic import render_label_map
+
+    cam = Camera(300.0, 300.0, 64.0, 64.0, 128, 128)
+    pose, transl = upright((0.0, 0.1, 4.0))
+    arm, hand = anny_body.joint_index("LeftArm"), anny_body.joint_index("LeftHand")
+    raised = pose.clone()
+    raised[0, arm] = torch.tensor([0.0, 0.0, 1.2])  # up and out to the side, in the image plane
+    with torch.no_grad():
+        out = anny_body(None, raised, transl)
+    ids = render_label_map(MaskRenderer(cam, 20, 4), anny_body, out.vertices[0], {}, spp=8)
+    dig = to_dig_labels(ids, "cihp")
+    regions = part_regions(ids, dig, "cihp")
+    assert "left_arm" in regions
+    target = torch.from_numpy(np.stack([(dig == c).astype(np.float32) for c in (1, 2, 3)], -1))
+    want = cam.project(out.joints[0, hand][None])[0]
+
+    def hand_error(w_parts):
+        f = Fitter(anny_body, {}, target, cam, FitConfig(w_parts=w_parts, spp=2, limb_flip_at=0.0),
+                   init={"transl": transl[0].numpy()}, part_regions=regions)
+        f.params.pose.data[0, 0] = pose[0, 0]
+        for t in f.params.tensors().values():
+            t.requires_grad_(True)
+        if w_parts > 0:
+            o = anny_body(f.params.betas, f.params.pose, f.params.transl)
+            assert "parts" in f.loss("body", o, f.coarse_target)[1]
+            assert "parts" not in f.loss("global", o, f.coarse_target)[1]
+        f._run_stage("body", 20, 0, [0, 20, 0])
+        with torch.no_grad():
+            j = anny_body(f.params.betas, f.params.pose, f.params.transl).joints[0, hand]
+        return float((cam.project(j[None])[0] - want).norm())
+
+    with_parts, without = hand_error(1.0), hand_error(0.0)
+    assert with_parts < 6.0 and without > 2 * with_parts, (with_parts, without)

@@ -270,6 +270,66 @@ def test_part_keypoints_from_a_drawn_parse():
     assert keypoints_from_parts(ids, dig, "simple") is None
 
 
+def test_part_regions_from_a_drawn_parse():
+    """Each part label of the person becomes a region of its pixel centres (evenly subsampled
+    to the cap, deterministic); regions under ``min_pixels``, other people and unpartitioned
+    conventions give none."""
+    from fitting.part_keypoints import part_regions
+
+    ids = np.zeros((100, 60), np.uint8)
+    ids[5:15, 25:35] = 13            # face: 100 pixels
+    ids[15:55, 18:42] = 5            # upper clothes
+    ids[15:25, 42:58] = 14           # left arm: 160 pixels
+    ids[30:33, 14:16] = 15           # right arm: 6 pixels, under min_pixels
+    ids[90:98, 32:40] = 18           # left shoe of another person
+    dig = to_dig_labels(ids, "cihp")
+    dig[85:, :] = 0                  # ... the selected person ends above it
+    r = part_regions(ids, dig, "cihp", max_pixels=64)
+    assert set(r) == {"head", "left_arm"}
+    assert r["head"].shape == (64, 2)
+    assert r["head"].min(0).tolist() == [25.5, 5.5] and r["head"].max(0).tolist() == [34.5, 14.5]
+    assert np.allclose(r["head"].mean(0), [30.0, 10.0], atol=0.6)
+    assert (r["left_arm"][:, 0] >= 42).all() and (r["left_arm"][:, 1] < 25).all()
+    assert np.array_equal(part_regions(ids, dig, "cihp", max_pixels=64)["left_arm"], r["left_arm"])
+    assert len(part_regions(ids, dig, "cihp")["head"]) == 100  # below the cap: every pixel
+    assert part_regions(ids, dig, "simple") == {}
+
+
+def test_part_vertices_of_the_body_are_its_limbs(anny_body):
+    """The left arm's vertices lie on the body's +x side (Anny's left) beyond the shoulder, the
+    head's above the neck, and each foot's at the bottom."""
+    from fitting.part_keypoints import PART_JOINTS, part_vertices
+
+    groups = part_vertices(anny_body.skinning_weights.numpy(), anny_body.joint_names, max_vertices=600)
+    assert set(groups) == set(PART_JOINTS)
+    v = anny_body.rest_vertices()[0].numpy()
+    assert all(len(g) <= 600 for g in groups.values())
+    assert (v[groups["left_arm"], 0] > 0.12).all() and (v[groups["right_arm"], 0] < -0.12).all()
+    assert v[groups["head"], 1].min() > max(v[groups["left_arm"], 1].max(), v[groups["right_arm"], 1].max())
+    assert v[groups["left_foot"], 1].max() < v[:, 1].min() + 0.15  # within a foot's height of the sole
+    assert v[groups["left_foot"], 0].mean() > 0 > v[groups["right_foot"], 0].mean()
+
+
+def test_part_term_values_and_its_pull():
+    """Zero when every region pixel lies on a projected vertex; a pixel d away costs
+    w ρ_σ(d² / diag²) / σ_final² averaged per region, then over regions; its gradient moves the
+    part's vertices towards the region."""
+    from fitting.fit.objective import part_term
+
+    size = (30, 40)  # diagonal 50
+    uv = {"a": torch.tensor([[10.0, 10.0], [20.0, 10.0]]), "b": torch.tensor([[5.0, 30.0]])}
+    assert float(part_term(uv, {"a": uv["a"].clone(), "b": uv["b"].clone()}, size, 0.1, 0.1, 2.0)) == 0.0
+    regions = {"a": torch.tensor([[10.0, 10.0], [20.0, 15.0]]), "b": torch.tensor([[5.0, 30.0]])}
+    d2 = 25.0 / 2500.0
+    rho = d2 * 0.01 / (d2 + 0.01)
+    want = 2.0 * ((0.0 + rho) / 2 + 0.0) / 2 / 0.02 ** 2
+    assert float(part_term(uv, regions, size, 0.1, 0.02, 2.0)) == pytest.approx(want, rel=1e-5)
+    moving = {k: t.clone().requires_grad_(True) for k, t in uv.items()}
+    part_term(moving, regions, size, 0.1, 0.02, 2.0).backward()
+    assert float(moving["a"].grad[1, 1]) < 0.0  # descending moves the vertex down to y = 15
+    assert float(moving["a"].grad[0].abs().sum()) == 0.0 and float(moving["b"].grad.abs().sum()) == 0.0
+
+
 def test_a_body_facing_away_starts_with_its_back_to_the_camera(anny_body):
     import roma
 

@@ -35,7 +35,7 @@ the global orientation, initialised to a half turn about x (upright, facing the 
 focal factor s scales camera-frame x and y of every vertex, exactly as scaling fx, fy would
 (depth, and so occlusion, is unchanged).
 """
-from fitting.fit.config import STAGES, FitConfig, config_overrides, render_seed
+from fitting.fit.config import DATA_TERMS, STAGES, FitConfig, config_overrides, render_seed
 from fitting.fit.fitter import TORSO_KEYPOINTS, Fitter
 from fitting.fit.garment_surface import lazy_surface
 from fitting.fit.latent_search import candidate_latents, candidate_names
@@ -43,6 +43,6 @@ from fitting.fit.objective import cosine_factor, keypoint_sigma_schedule
 from fitting.fit.placement import HEAD_HEIGHT, default_camera, initial_body
 from fitting.fit.state import BodyParams, FitResult, GarmentState, LatentPose
 
-__all__ = ["STAGES", "FitConfig", "config_overrides", "render_seed", "TORSO_KEYPOINTS", "Fitter", "lazy_surface",
+__all__ = ["DATA_TERMS", "STAGES", "FitConfig", "config_overrides", "render_seed", "TORSO_KEYPOINTS", "Fitter", "lazy_surface",
            "candidate_latents", "candidate_names", "cosine_factor", "keypoint_sigma_schedule", "HEAD_HEIGHT",
            "default_camera", "initial_body", "BodyParams", "FitResult", "GarmentState", "LatentPose"]

@@ -12,6 +12,9 @@ import ast
 from dataclasses import dataclass, fields
 
 STAGES = ("global", "body", "garments")
+# the loss terms that measure the image (the rest are priors and penalties): what the pose
+# branches compare, and what loss.png draws solid
+DATA_TERMS = ("silhouette", "iou", "keypoints", "parts")
 
 
 @dataclass(frozen=True)
@@ -96,6 +99,12 @@ class LossWeights:
             geometrically to ``keypoint_sigma`` over the ``global`` and ``body`` stages, so a
             far keypoint first pulls like a quadratic (a limb on the wrong side is freed);
             0: off. (Default: 0.1)
+        w_parts: from the ``body`` stage on, the part term: each pixel of the parser's face,
+            arm, leg and shoe regions near the image of that body part
+            (:func:`fitting.fit.objective.part_term`, robust at the keypoint term's scale);
+            0: off. (Default: 1.0)
+        part_sigma: > 0: the part term's robust scale (fraction of the image diagonal), fixed;
+            0: the keypoint term's. (Default: 0.0)
         w_pose_prior: the pose prior's energy E(θ) (``pose_space='angles'``). (Default: 0.02)
         w_shape_prior: the shape prior's energy E(β). (Default: 0.01)
         w_latent: ‖z − z̄‖² of each garment code, z̄ the code the latent search chose. (Default: 0.05)
@@ -111,6 +120,8 @@ class LossWeights:
     w_keypoints: float = 1.0
     keypoint_sigma: float = 0.02
     keypoint_sigma_start: float = 0.1
+    w_parts: float = 1.0
+    part_sigma: float = 0.0
     w_pose_prior: float = 0.02
     w_shape_prior: float = 0.01
     w_latent: float = 0.05

@@ -32,7 +32,7 @@ from fitting.fit.garment_surface import GarmentSurfaces, meshing_config
 from fitting.fit.latent_search import LatentSearch
 from fitting.fit.limb_moves import LimbMoves
 from fitting.fit.objective import (cosine_factor, facing_term, interpenetration, keypoint_sigma_schedule,
-                                   keypoint_term, latent_pose_prior_term, latent_term, silhouette_term)
+                                   keypoint_term, latent_pose_prior_term, latent_term, part_term, silhouette_term)
 from fitting.fit.placement import initial_body
 from fitting.fit.pose_branches import PoseBranches
 from fitting.fit.state import LABEL_OF, BodyParams, FitResult, GarmentState, LatentPose
@@ -60,6 +60,8 @@ class Fitter(GarmentSurfaces, LatentSearch, LimbMoves, PoseBranches):
             left shoulder's keypoint left of the right one): the body starts turned so.
         head: (H, W) bool face and hair pixels at the render resolution, or None: sizes a body
             whose lower part the photo cuts or hides (:func:`initial_body`).
+        part_regions: {region: (N, 2) pixels at the render resolution} of the parser's part
+            labels (:func:`fitting.part_keypoints.part_regions`), for the part term; None: none.
         known: (H, W) float, 1 where the target says something, 0 on unknown pixels (labels no
             model represents, pixels outside the photo): those pixels count in no loss term.
             None: every pixel is known.
@@ -68,7 +70,8 @@ class Fitter(GarmentSurfaces, LatentSearch, LimbMoves, PoseBranches):
     def __init__(self, body: BodyModel, garments: dict[str, GarmentModel], target: torch.Tensor, camera: Camera,
                  config: FitConfig = FitConfig(), pose_prior=None, shape_prior=None, keypoints: Keypoints | None = None,
                  init: dict | None = None, optimise_focal: bool = False, device: str = "auto", progress=None,
-                 known: torch.Tensor | None = None, facing_away: bool = False, head: torch.Tensor | None = None):
+                 known: torch.Tensor | None = None, facing_away: bool = False, head: torch.Tensor | None = None,
+                 part_regions: dict[str, np.ndarray] | None = None):
         self.body, self.config, self.camera = body, config, camera
         self.target = target
         self.known = None if known is None or bool((known >= 1).all()) else known.to(target.dtype)
@@ -129,6 +132,13 @@ class Fitter(GarmentSurfaces, LatentSearch, LimbMoves, PoseBranches):
             trunk_only = config.global_keypoints == "torso" or (config.global_keypoints == "auto"
                                                                  and (init or {}).get("pose") is None)
             self._kp_conf_global = self._kp_conf * torso if trunk_only else self._kp_conf
+        self._parts = None  # region -> (vertex indices, (N, 2) pixels)
+        if part_regions:
+            from fitting.part_keypoints import part_vertices
+
+            groups = part_vertices(body.skinning_weights.cpu().numpy(), body.joint_names)
+            self._parts = {k: (torch.as_tensor(groups[k]), torch.as_tensor(xy, dtype=torch.float32))
+                           for k, xy in part_regions.items() if k in groups and len(xy)} or None
         self._facing = config.w_facing if (init or {}).get("pose") is None else 0.0
         self._kp_sigma = config.keypoint_sigma
         self._latent: LatentPose | None = None  # pose_space='latent', from the body stage on
@@ -280,6 +290,8 @@ class Fitter(GarmentSurfaces, LatentSearch, LimbMoves, PoseBranches):
             stage != "garments" and bool(self.garments) and c.body_free_under_garments))
         if self._kp_names is not None and c.w_keypoints > 0:
             terms["keypoints"] = self.keypoint_term(out, stage)
+        if self._parts is not None and c.w_parts > 0 and stage != "global":
+            terms["parts"] = self.part_term(out)
         if stage == "global" and self._facing > 0:
             terms["facing"] = self.facing_term()
         if self._latent is not None:
@@ -306,6 +318,14 @@ class Fitter(GarmentSurfaces, LatentSearch, LimbMoves, PoseBranches):
         conf = self._kp_conf_global if stage == "global" else self._kp_conf
         return keypoint_term(uv, self._kp_xy, conf, (self.camera.width, self.camera.height), self._kp_sigma,
                              c.keypoint_sigma, c.w_keypoints)
+
+    def part_term(self, out) -> torch.Tensor:
+        """:func:`fitting.fit.objective.part_term` of the posed body's part vertices."""
+        c = self.config
+        v = self._to_camera(out.vertices[0])
+        uv = {k: self.camera.project(v[idx]) for k, (idx, _) in self._parts.items()}
+        return part_term(uv, {k: xy for k, (_, xy) in self._parts.items()}, (self.camera.width, self.camera.height),
+                         c.part_sigma or self._kp_sigma, c.part_sigma or c.keypoint_sigma, c.w_parts)
 
     def facing_term(self) -> torch.Tensor:
         """w_facing sin² of the body's turn about the vertical (its forward axis in the camera frame)."""

@@ -2,6 +2,7 @@
 
     L = Σ_c L_IoU(render_c, S_c) + w_sil L_IoU(person) + w_kp L_kp + w_pose E_pose(θ)
         + w_shape E_shape(β) + w_z ‖z − z̄‖² (+ w_facing sin²(yaw) in the ``global`` stage)
+        (+ w_parts L_parts, the parser's part regions, from the ``body`` stage on)
 
 :meth:`fitting.fit.Fitter.loss` assembles them per stage.
 """
@@ -37,6 +38,21 @@ def keypoint_term(uv: torch.Tensor, xy: torch.Tensor, conf: torch.Tensor, image_
     d2 = ((uv - xy) ** 2).sum(-1) / (w ** 2 + h ** 2)
     sigma2 = sigma ** 2
     return weight * (conf * d2 * sigma2 / (d2 + sigma2)).sum() / sigma_final ** 2 / len(d2)
+
+
+def part_term(uv: dict[str, torch.Tensor], regions: dict[str, torch.Tensor], image_size: tuple[int, int],
+              sigma: float, sigma_final: float, weight: float) -> torch.Tensor:
+    """w · mean over regions of mean over a region's pixels p of ρ_σ(min_v ‖p − uv_v‖² / diagonal²)
+    / σ_final²: every pixel of a parser's part region (a hand, the face) near the image of that
+    body part. One-sided on purpose: a part hidden behind the trunk or under a sleeve has no
+    pixels, and costs nothing. ρ_σ as in :func:`keypoint_term`. uv: {region: (V, 2) projected
+    vertices of the part}; regions: {region: (N, 2) pixels}; image_size: (w, h)."""
+    w, h = image_size
+    terms = []
+    for name, xy in regions.items():
+        d2 = torch.cdist(xy, uv[name]).amin(1) ** 2 / (w ** 2 + h ** 2)
+        terms.append((d2 * sigma ** 2 / (d2 + sigma ** 2)).mean())
+    return weight * torch.stack(terms).mean() / sigma_final ** 2
 
 
 def facing_term(root_rotvec: torch.Tensor, weight: float) -> torch.Tensor:

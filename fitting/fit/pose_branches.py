@@ -15,7 +15,7 @@ import time
 
 import torch
 
-from fitting.fit.config import choice_iterations
+from fitting.fit.config import DATA_TERMS, choice_iterations
 from fitting.fit.state import LatentPose
 
 logger = logging.getLogger(__name__)
@@ -52,7 +52,7 @@ class PoseBranches:
 
     @torch.no_grad()
     def data_score(self, stage: str, it: int) -> float:
-        """The data terms (silhouette, keypoints, and in the ``garments`` stage the per-class
+        """The data terms (silhouette, keypoints, parts, and in the ``garments`` stage the per-class
         soft IoU) of ``stage``'s loss for the current body and garments, one render with seed
         ``it`` (the garment stage's resolution): what :meth:`_both_branches` compares (each
         branch has its own prior)."""
@@ -60,7 +60,7 @@ class PoseBranches:
             self._level_now = self.garment_level
         out, posed, masks = self.render_all(stage, it)
         _, terms = self.loss(stage, out, masks, posed)
-        return sum(v for k, v in terms.items() if k in ("silhouette", "keypoints", "iou"))
+        return sum(v for k, v in terms.items() if k in DATA_TERMS)
 
     def _snapshot(self, opt: torch.optim.Optimizer | None = None) -> dict:
         p = self.params
