@@ -132,3 +132,47 @@ def test_sleeve_stays_on_the_arm_and_garment_fits_a_shaped_body(body):
     gap_neutral = MeshQuery(mean.vertices, mean.faces).unsigned_distance(vn)
     assert np.median(np.abs(gap_neutral - gap_shaped)) < 0.005
     assert np.abs(vn - v).max() > 0.02  # the shapes differ: the transform did move it
+
+
+def test_walking_leaves_an_aline_skirt_around_both_legs(body):
+    # eight consecutive frames (30 fps) of the shipped CMU walk 07_01, upright at the origin as
+    # `dig data make` poses the body: a skirt hung from the waist band must stay around both legs
+    from pathlib import Path
+
+    from data.poses import Retargeter, read_bvh
+    from dig_models.geometry.mesh_queries import MeshQuery
+
+    path = Path(D.__file__).parent / "poses" / "cmu" / "07_01.bvh"
+    if not path.is_file():
+        pytest.skip(f"CMU walk not at {path}")
+    torch.set_num_threads(1)
+    poses, _ = Retargeter.for_body(body)(read_bvh(path))
+    poses = poses.float()
+    poses[:, 0] = 0.0
+    params = G.GarmentParams(family="skirt", flare=0.5, skirt_length=0.8, looseness=0.015, waist_band=0.5)
+    v, f = G.make_garment(params)
+    cfg = dataclasses.replace(D.DrapeConfig(), settle_frames=12)
+    res = D.drape_sequence(v, f, body, torch.zeros(6), poses, cfg, pinned=G.belt_vertices(v, f, params))
+    assert len(res.frame_index) == len(poses) and not any(res.dropped.values())
+    assert res.inside_fraction.max() < 0.01
+    with torch.no_grad():
+        out = body(None, poses[-1:])
+    J, posed = out.joints[0].numpy(), out.vertices[0].numpy()
+    knees = {s: J[body.joint_index(f"{s}Leg")] for s in ("Left", "Right")}
+    assert abs(knees["Left"][2] - knees["Right"][2]) > 0.1  # mid-stride: one knee well ahead
+    q = res.garment_vertices[-1]
+    # the hem hangs on both sides of the mid-sagittal plane (x = 0: the root is not turned)
+    hem = min(G.boundary_loops(f), key=lambda lp: v[lp, 1].mean())
+    left, right = int((q[hem, 0] > 0).sum()), int((q[hem, 0] < 0).sum())
+    assert min(left, right) > 0.5 * max(left, right)
+    # the cloth goes round each knee: seen from the knee, cloth at its height in every 45° sector
+    # (a skirt wrapped onto one leg leaves the other knee's inner side bare)
+    for side, k in knees.items():
+        ring = q[np.abs(q[:, 1] - k[1]) < 0.03]
+        sector = np.floor((np.arctan2(ring[:, 2] - k[2], ring[:, 0] - k[0]) + np.pi) / (np.pi / 4)).astype(int)
+        assert len(np.unique(sector % 8)) == 8, side
+    # no cloth caught inside the thighs, between the crotch and the knees
+    hip_y = 0.5 * (J[body.joint_index("LeftUpLeg"), 1] + J[body.joint_index("RightUpLeg"), 1])
+    thighs = (q[:, 1] < hip_y - 0.05) & (q[:, 1] > max(k[1] for k in knees.values()))
+    inside = MeshQuery(posed, body.faces.numpy()).contains(q)
+    assert thighs.sum() > 100 and not (inside & thighs).any()
