@@ -149,6 +149,9 @@ class GeneratorConfig:
             the SDF preprocessing's margin).
         skirt_min_edge: the shortest edge a skirt's or dress's final pass may take to reach
             ``target_vertices`` (a mini skirt's area asks for less than ``edge_range``'s floor).
+        skirt_max_vertices: a skirt or dress with more vertices at ``edge_range``'s ceiling (an
+            adult's flared ankle-length dress) is remeshed coarser to about this count, under
+            the 10k a drape sequence's cost allows.
     """
 
     grid_step: float = 0.008
@@ -159,6 +162,7 @@ class GeneratorConfig:
     remesh_iterations: int = 8
     skirt_max_radius: float = 0.55
     skirt_min_edge: float = 0.006
+    skirt_max_vertices: int = 8000
 
 
 @dataclass
@@ -634,10 +638,13 @@ def make_garment(params: GarmentParams, cfg: GeneratorConfig = GeneratorConfig()
     # an equilateral mesh of edge h has about area / (√3/2 · h²) vertices
     h = float(np.clip(np.sqrt(area / (0.866 * cfg.target_vertices)), *cfg.edge_range))
     v, f = _remesh(v, f, h, cfg.remesh_iterations)
-    if params.family in SKIRT_FAMILIES + DRESS_FAMILIES and len(v) < 0.9 * cfg.target_vertices:
-        # a mini skirt is smaller than any other garment: below edge_range's floor, one more pass
-        # at the edge length that the count measured says gives target_vertices
-        h2 = max(h * np.sqrt(len(v) / cfg.target_vertices), cfg.skirt_min_edge)
+    if params.family in SKIRT_FAMILIES + DRESS_FAMILIES and not \
+            0.9 * cfg.target_vertices <= len(v) <= cfg.skirt_max_vertices:
+        # a mini skirt is smaller than any other garment, an adult's flared ankle-length dress far
+        # larger: outside edge_range, one more pass at the edge length that the count measured
+        # says gives target_vertices (or skirt_max_vertices)
+        goal = cfg.target_vertices if len(v) < cfg.target_vertices else 0.9 * cfg.skirt_max_vertices
+        h2 = max(h * np.sqrt(len(v) / goal), cfg.skirt_min_edge)
         v, f = _remesh(v, f, h2, cfg.remesh_iterations)
     full = MeshQuery(body.vertices, body.faces)
     v = _push_outside(v, full, cfg.min_gap)

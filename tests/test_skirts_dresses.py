@@ -185,3 +185,21 @@ def test_skirt_and_dress_params_round_trip_and_validate():
         G.GarmentParams(family="skirt", flare=1.5)
     with pytest.raises(ValueError, match="no cut field"):
         G.cut_field(np.zeros((1, 3)), G.GarmentParams(family="skirt"), G.canonical_body())
+
+
+def test_widest_skirt_on_an_adult_body_fits_the_lower_cube_once_neutral():
+    # `dig data make` makes each garment on the sequence's adult body and stores its neutral-shape
+    # template on the mean body: the widest, longest, loosest skirt must still fit the lower cube
+    from data.cloth3d import neutral_shape
+    from data.make import body_shape
+    from dig_models.body import load_body_model
+    from dig_models.garment_space import check_fits
+    from dig_models.geometry.mesh_queries import MeshQuery
+
+    body = load_body_model("anny")
+    shaped = G.shaped_canonical_body(body_shape(16, body), body)
+    p = G.GarmentParams(family="skirt", flare=1.0, skirt_length=1.0, looseness=0.035, waist_band=0.0)
+    v, f = G.make_garment(p, body=shaped)
+    assert len(G.boundary_loops(f)) == 2 and 3000 <= len(v) <= 10000
+    assert not MeshQuery(shaped.vertices, shaped.faces).contains(v).any()
+    check_fits(neutral_shape(v, f, shaped.vertices, G.canonical_body().vertices), "lower", margin=0.035)
