@@ -104,7 +104,10 @@ class LossWeights:
             (:func:`fitting.fit.objective.part_term`, robust at the keypoint term's scale);
             0: off. (Default: 1.0)
         part_sigma: > 0: the part term's robust scale (fraction of the image diagonal), fixed;
-            0: the keypoint term's. (Default: 0.0)
+            0: the keypoint term's, which starts wide (``keypoint_sigma_start``). Fixed at the
+            keypoint term's final scale, a region pulls only the part that is already near it:
+            a neighbour's arm given to the wrong person by the split, or a face seen from the
+            side, does not drag a limb across the body. (Default: 0.02)
         w_pose_prior: the pose prior's energy E(θ) (``pose_space='angles'``). (Default: 0.02)
         w_shape_prior: the shape prior's energy E(β). (Default: 0.01)
         w_latent: ‖z − z̄‖² of each garment code, z̄ the code the latent search chose. (Default: 0.05)
@@ -121,7 +124,7 @@ class LossWeights:
     keypoint_sigma: float = 0.02
     keypoint_sigma_start: float = 0.1
     w_parts: float = 1.0
-    part_sigma: float = 0.0
+    part_sigma: float = 0.02
     w_pose_prior: float = 0.02
     w_shape_prior: float = 0.01
     w_latent: float = 0.05
