@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from data import garments as G
+from data import skirts as S
 
 # Hand-set parameters, so each test knows what it built: a straight and an A-line skirt that differ
 # in the flare alone, a flared mini, and dresses with each bodice.
@@ -69,10 +70,10 @@ def test_skirt_is_open_at_waist_and_hem_where_the_parameters_put_them(built, bod
     for name in ("straight", "aline", "flared_mini"):
         p, v, f = built[name]
         hem, waist = _loops_by_height(v, f)
-        assert np.abs(v[waist, 1] - G.waist_y(p, body)).max() < 0.005
-        assert np.abs(v[hem, 1] - G.hem_y(p, body)).max() < 0.005  # a level hem
+        assert np.abs(v[waist, 1] - S.waist_y(p, body)).max() < 0.005
+        assert np.abs(v[hem, 1] - S.hem_y(p, body)).max() < 0.005  # a level hem
     # long skirts end below the knee, a mini above it
-    assert G.hem_y(SKIRTS["aline"], body) < knee - 0.1 and G.hem_y(SKIRTS["flared_mini"], body) > knee + 0.1
+    assert S.hem_y(SKIRTS["aline"], body) < knee - 0.1 and S.hem_y(SKIRTS["flared_mini"], body) > knee + 0.1
     # the waist band is fitted (no ease), the hips below it eased by the looseness
     p, v, f = built["aline"]
     from dig_models.geometry.mesh_queries import MeshQuery
@@ -87,14 +88,14 @@ def test_profile_encloses_the_body_and_flares_monotonically(body):
     cfg = G.GeneratorConfig()
     for flare in (0.0, 0.15, 0.5, 1.0):
         p = G.GarmentParams(family="skirt", flare=flare, skirt_length=1.0, looseness=0.02)
-        prof = G.skirt_profile(p, body, G.waist_y(p, body), G.hem_y(p, body), cfg)
+        prof = S.skirt_profile(p, body, S.waist_y(p, body), S.hem_y(p, body), cfg)
         assert (prof.radius >= prof.body_radius + p.gap - 1e-9).all()  # the cloth clears the hull
         assert prof.radius.max() <= cfg.skirt_max_radius + 1e-9
         if flare >= 0.15:  # falls from the hips: never narrower going down
             assert (np.diff(prof.radius, axis=0) >= -1e-9).all()
     # the cap levels the widest flare off: the hem's widest point no farther than the cap
     p = G.GarmentParams(family="skirt", flare=1.0, skirt_length=1.0, looseness=0.05)
-    prof = G.skirt_profile(p, body, G.waist_y(p, body), G.hem_y(p, body), cfg)
+    prof = S.skirt_profile(p, body, S.waist_y(p, body), S.hem_y(p, body), cfg)
     assert prof.radius[-1].max() > cfg.skirt_max_radius - 0.02
 
 
