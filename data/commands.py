@@ -35,6 +35,10 @@ def register(sub) -> None:
     m.add_argument("--n-lower", type=int, default=None, help="train lower garments")
     m.add_argument("--n-hard-upper", type=int, default=None, help="TEST HARD upper garments")
     m.add_argument("--n-hard-lower", type=int, default=None, help="TEST HARD lower garments")
+    m.add_argument("--n-skirt", type=int, default=None, help="train skirts (lower class; default 0)")
+    m.add_argument("--n-dress", type=int, default=None, help="train dresses (dress class; default 0)")
+    m.add_argument("--n-hard-skirt", type=int, default=None, help="TEST HARD skirts (default 0)")
+    m.add_argument("--n-hard-dress", type=int, default=None, help="TEST HARD dresses (default 0)")
     m.add_argument("--frames", type=int, default=None, help="motion frames per sequence")
     m.add_argument("--seed", type=int, default=None)
     m.add_argument("--motion", choices=["cmu", "procedural"], default=None, help="motion source")
@@ -70,8 +74,9 @@ def _cmd_make(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)  # the CPU is shared; Newton/warp run single-threaded on it anyway
     cfg = CONFIGS[args.config]
-    over = {k: getattr(args, k) for k in ("n_upper", "n_lower", "n_hard_upper", "n_hard_lower", "frames", "seed",
-                                          "motion") if getattr(args, k) is not None}
+    over = {k: getattr(args, k) for k in ("n_upper", "n_lower", "n_hard_upper", "n_hard_lower", "n_skirt", "n_dress",
+                                          "n_hard_skirt", "n_hard_dress", "frames", "seed", "motion")
+            if getattr(args, k) is not None}
     cfg = dataclasses.replace(cfg, **over)
     if args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")

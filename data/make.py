@@ -11,6 +11,10 @@ Splits: ``train`` sequences use training garments on motions of the training CMU
 (:func:`data.poses.is_held_out`). TEST EASY is not stored: it is the last 10 % of the frames of
 each train sequence (:func:`data.formats.easy_split_frames`).
 
+Skirts (lower class) and dresses (dress class) are opt-in groups of their own (``n_skirt``,
+``n_dress``, ``n_hard_skirt``, ``n_hard_dress``, default 0): a folder made without them keeps its
+plan and its ``config.json``, and can grow by them.
+
 Each sequence's body is an adult of random shape (:func:`body_shape`); its garment is made on
 that body, simulated on it, and stored as the neutral-shape template on the mean body (the
 supplementary's transform, :func:`data.cloth3d.neutral_shape`), so garments fit the body they
@@ -31,13 +35,17 @@ import torch
 from data.drape import DrapeConfig, drape_sequence, procedural_motion, random_betas
 from data.formats import SequenceData, easy_split_frames, save_index, save_sequence  # noqa: F401 (re-exported)
 from data.cloth3d import neutral_shape
-from data.garments import (LOWER_FAMILIES, UPPER_FAMILIES, belt_vertices, canonical_body, make_garment,
-                           params_to_json, sample_params, shaped_canonical_body)
+from data.garments import (DRESS_FAMILIES, LOWER_FAMILIES, SKIRT_FAMILIES, UPPER_FAMILIES, belt_vertices,
+                           canonical_body, make_garment, params_to_json, sample_params, shaped_canonical_body)
 from dig_models.files import atomic_json
 
 # settings added after a folder was started that leave its complete sequences as they are
 RESUME_DEFAULTS = {"drape": ("max_distance",), "make": ("min_frames",)}
-GROWABLE = ("n_upper", "n_lower", "n_hard_upper", "n_hard_lower")  # counts a rerun may raise
+GROWABLE = ("n_upper", "n_lower", "n_hard_upper", "n_hard_lower",  # counts a rerun may raise
+            "n_skirt", "n_dress", "n_hard_skirt", "n_hard_dress")
+# counts added with skirts and dresses: left out of config.json while 0, so a folder made without
+# them keeps its config byte for byte (and its plan: their groups are empty)
+OPT_IN = ("n_skirt", "n_dress", "n_hard_skirt", "n_hard_dress")
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "datasets" / "dig_default"
 
 
@@ -47,6 +55,8 @@ class MakeConfig:
 
     Attributes:
         n_upper, n_lower: train garments per class; n_hard_upper, n_hard_lower: TEST HARD garments.
+        n_skirt, n_hard_skirt: train / TEST HARD skirts (lower class, sequences of their own
+            group); n_dress, n_hard_dress: train / TEST HARD dresses (dress class). Default 0: opt-in.
         frames: motion frames per sequence (recorded unless dropped).
         settle_frames: simulated, unrecorded frames from the canonical body to the first pose.
         seed: master seed.
@@ -66,11 +76,15 @@ class MakeConfig:
     motion: str = "cmu"
     keyposes: int = 3
     min_frames: int = 40
+    n_skirt: int = 0
+    n_dress: int = 0
+    n_hard_skirt: int = 0
+    n_hard_dress: int = 0
 
     def __post_init__(self):
         if self.motion not in ("cmu", "procedural"):
             raise ValueError(f"motion must be 'cmu' or 'procedural', got {self.motion!r}")
-        if self.frames < 1 or min(self.n_upper, self.n_lower, self.n_hard_upper, self.n_hard_lower) < 0:
+        if self.frames < 1 or min(getattr(self, k) for k in GROWABLE) < 0:
             raise ValueError(f"bad dataset size in {self}")
         if self.keyposes < 2:
             raise ValueError(f"keyposes must be >= 2, got {self.keyposes}")
@@ -83,25 +97,35 @@ CONFIGS: dict[str, MakeConfig] = {
 }
 
 
+def config_json(cfg: MakeConfig) -> dict:
+    """``cfg`` as ``config.json``'s ``make`` part: the opt-in counts (:data:`OPT_IN`) only when > 0."""
+    return {k: v for k, v in dataclasses.asdict(cfg).items() if k not in OPT_IN or v}
+
+
 def plan(cfg: MakeConfig) -> list[dict]:
-    """Every sequence of the dataset: id, split, class, family, garment seed, motion seed."""
+    """Every sequence of the dataset: id, split, class, family, garment seed, motion seed.
+
+    Groups (split, class, families): each numbers its sequences from 0 and seeds sequence i from
+    its group's index, so raising one count adds sequences without changing any other. A skirt's
+    id is ``<split>_lower_<i>_skirt`` (the lower class, its own numbering), a dress's
+    ``<split>_dress_<i>_dress``."""
     out = []
     groups = [("train", "upper", cfg.n_upper, UPPER_FAMILIES), ("train", "lower", cfg.n_lower, LOWER_FAMILIES),
               ("test_hard", "upper", cfg.n_hard_upper, UPPER_FAMILIES),
-              ("test_hard", "lower", cfg.n_hard_lower, LOWER_FAMILIES)]
+              ("test_hard", "lower", cfg.n_hard_lower, LOWER_FAMILIES),
+              ("train", "lower", cfg.n_skirt, SKIRT_FAMILIES), ("train", "dress", cfg.n_dress, DRESS_FAMILIES),
+              ("test_hard", "lower", cfg.n_hard_skirt, SKIRT_FAMILIES),
+              ("test_hard", "dress", cfg.n_hard_dress, DRESS_FAMILIES)]
+    rank = {}
     for gi, (split, cls, n, fams) in enumerate(groups):
         for i in range(n):
             fam = fams[i % len(fams)]
             gseed = cfg.seed * 100_000 + gi * 10_000 + i
             out.append({"id": f"{split}_{cls}_{i:03d}_{fam}", "split": split, "class": cls, "family": fam,
                         "garment_seed": gseed, "motion_seed": gseed})
-    # interleave the classes (train upper 0, train lower 0, upper 1, ...) so that a dataset still being
-    # made, or stopped early, holds both classes in equal numbers
-    rank = {}
-    for e in out:
-        k = (e["split"], e["class"])
-        rank[e["id"]] = (e["split"] != "train", rank.get(k, 0), e["class"] != "upper")
-        rank[k] = rank.get(k, 0) + 1
+            # interleave the groups (train upper 0, train lower 0, skirt 0, dress 0, upper 1, ...) so
+            # that a dataset still being made, or stopped early, holds every group in equal numbers
+            rank[out[-1]["id"]] = (split != "train", i, gi)
     return sorted(out, key=lambda e: rank[e["id"]])
 
 
@@ -220,6 +244,31 @@ def _worker_make(job) -> tuple[str, dict]:
     return entry["id"], seq.meta
 
 
+def check_resumable(cfg_path: Path, config: dict) -> None:
+    """Raise ValueError unless a folder whose ``config.json`` is ``cfg_path`` (if any) can go on with
+    ``config`` (``{"make": config_json(cfg), "drape": ...}``): the same settings, counts raised or equal."""
+    if not cfg_path.is_file():
+        return
+    old = json.loads(cfg_path.read_text())
+    # checks added after a folder was started (they change no recorded frame) are read at
+    # their defaults, so the folder can resume
+    for part, keys in RESUME_DEFAULTS.items():
+        for k in keys:
+            old.setdefault(part, {}).setdefault(k, config[part][k])
+    # the plan gives sequence i the same seeds whatever the counts, so a folder can grow: more
+    # garments per group is the same dataset extended; fewer would orphan finished sequences
+    new = json.loads(json.dumps(config))
+    for k in GROWABLE:
+        if new["make"].get(k, 0) < old["make"].get(k, 0):
+            raise ValueError(f"{cfg_path}: the folder holds {old['make'][k]} for {k}, more than the "
+                             f"{new['make'].get(k, 0)} asked for; a dataset can grow, not shrink")
+        if k in new["make"]:
+            old["make"][k] = new["make"][k]
+    if old != new:
+        raise ValueError(f"{cfg_path}: the folder holds a dataset made with another config; "
+                         f"use another --out or delete the folder")
+
+
 def make_dataset(out: str | Path = DEFAULT_OUT, cfg: MakeConfig = CONFIGS["default"],
                  drape_cfg: DrapeConfig | None = None, log=print, workers: int = 1) -> list[dict]:
     """Generate (or finish) the dataset in ``out``; returns the index entries.
@@ -233,26 +282,9 @@ def make_dataset(out: str | Path = DEFAULT_OUT, cfg: MakeConfig = CONFIGS["defau
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     drape_cfg = drape_cfg or dataclasses.replace(DrapeConfig(), settle_frames=cfg.settle_frames)
-    config = {"make": dataclasses.asdict(cfg), "drape": dataclasses.asdict(drape_cfg)}
+    config = {"make": config_json(cfg), "drape": dataclasses.asdict(drape_cfg)}
     cfg_path = out / "config.json"
-    if cfg_path.is_file():
-        old = json.loads(cfg_path.read_text())
-        # checks added after a folder was started (they change no recorded frame) are read at
-        # their defaults, so the folder can resume
-        for part, keys in RESUME_DEFAULTS.items():
-            for k in keys:
-                old.setdefault(part, {}).setdefault(k, config[part][k])
-        # the plan gives sequence i the same seeds whatever the counts, so a folder can grow: more
-        # garments per group is the same dataset extended; fewer would orphan finished sequences
-        new = json.loads(json.dumps(config))
-        for k in GROWABLE:
-            if new["make"][k] < old["make"].get(k, 0):
-                raise ValueError(f"{cfg_path}: the folder holds {old['make'][k]} for {k}, more than the "
-                                 f"{new['make'][k]} asked for; a dataset can grow, not shrink")
-            old["make"][k] = new["make"][k]
-        if old != new:
-            raise ValueError(f"{cfg_path}: the folder holds a dataset made with another config; "
-                             f"use another --out or delete the folder")
+    check_resumable(cfg_path, config)
     atomic_json(cfg_path, config, indent=1)
     entries = plan(cfg)
     for stale in out.glob(".tmp_*"):  # half-written sequences of an interrupted run

@@ -147,3 +147,81 @@ def test_make_with_two_workers(tmp_path):
     for i in expected:
         seq = load_sequence(out / i)
         assert seq.num_frames + sum(seq.meta["dropped_frames"].values()) == CONFIGS["tiny"].frames
+
+
+
+
+def _plan_sha(cfg):
+    import hashlib
+
+    return hashlib.sha256(json.dumps(plan(cfg)).encode()).hexdigest()[:16]
+
+
+def test_default_plan_and_config_unchanged_by_the_skirt_and_dress_counts():
+    from data.make import config_json
+
+    # sha256 of json.dumps(plan(...)) taken with data/make.py of a88a788, before these counts
+    assert _plan_sha(CONFIGS["default"]) == "3ef58febaae9e410"
+    assert _plan_sha(CONFIGS["tiny"]) == "a9638b2274583764"
+    # config.json of a folder made without skirts or dresses holds the keys it held before
+    assert list(config_json(CONFIGS["default"])) == ["n_upper", "n_lower", "n_hard_upper", "n_hard_lower", "frames",
+                                                    "settle_frames", "seed", "motion", "keyposes", "min_frames"]
+
+
+def test_skirt_and_dress_plan_entries():
+    import dataclasses
+
+    base = dataclasses.replace(CONFIGS["default"], n_upper=3, n_lower=3, n_hard_upper=1, n_hard_lower=1)
+    cfg = dataclasses.replace(base, n_skirt=4, n_dress=2, n_hard_skirt=1, n_hard_dress=2)
+    p = plan(cfg)
+    old = [e for e in p if e["family"] not in ("skirt", "dress")]
+    assert old == plan(base)  # the other sequences keep their ids, seeds and order
+    new = [e for e in p if e["family"] in ("skirt", "dress")]
+    assert [e["id"] for e in new if e["split"] == "train"] == [
+        "train_lower_000_skirt", "train_dress_000_dress", "train_lower_001_skirt", "train_dress_001_dress",
+        "train_lower_002_skirt", "train_lower_003_skirt"]
+    assert [e["id"] for e in new if e["split"] == "test_hard"] == [
+        "test_hard_lower_000_skirt", "test_hard_dress_000_dress", "test_hard_dress_001_dress"]
+    assert {(e["family"], e["class"]) for e in new} == {("skirt", "lower"), ("dress", "dress")}
+    ids = [e["id"] for e in p]
+    assert len(set(ids)) == len(ids) and len({e["garment_seed"] for e in p}) == len(p)
+    # interleaved: the first train sequences hold one of each group, all train before TEST HARD
+    assert [e["family"] for e in p[:4]] == ["tshirt", "trousers", "skirt", "dress"]
+    assert [e["split"] for e in p] == sorted((e["split"] for e in p), key=lambda s: s != "train")
+    # one more skirt adds a sequence and changes no other
+    more = plan(dataclasses.replace(cfg, n_skirt=5))
+    assert [e for e in more if e["id"] != "train_lower_004_skirt"] == p
+
+
+def test_a_folder_made_without_skirts_grows_by_skirts_and_refuses_to_shrink(tmp_path):
+    import dataclasses
+
+    from data.drape import DrapeConfig
+    from data.make import check_resumable, config_json
+
+    drape = dataclasses.asdict(DrapeConfig())
+    path = tmp_path / "config.json"
+    old = dataclasses.replace(CONFIGS["tiny"])
+    path.write_text(json.dumps({"make": config_json(old), "drape": drape}))
+    check_resumable(path, {"make": config_json(old), "drape": drape})
+    grown = dataclasses.replace(old, n_skirt=2, n_hard_dress=1)
+    check_resumable(path, {"make": config_json(grown), "drape": drape})
+    path.write_text(json.dumps({"make": config_json(grown), "drape": drape}))
+    with pytest.raises(ValueError, match="grow, not shrink"):
+        check_resumable(path, {"make": config_json(old), "drape": drape})
+    with pytest.raises(ValueError, match="another config"):
+        check_resumable(path, {"make": config_json(dataclasses.replace(grown, frames=6)), "drape": drape})
+
+
+def test_make_command_passes_the_skirt_and_dress_counts(monkeypatch, tmp_path):
+    import data.make
+    from fitting.cli import main
+
+    seen = {}
+    monkeypatch.setattr(data.make, "make_dataset", lambda out, cfg, workers: seen.update(cfg=cfg, out=out))
+    assert main(["data", "make", "--config", "tiny", "--out", str(tmp_path), "--n-skirt", "3", "--n-dress", "2",
+                 "--n-hard-skirt", "1", "--n-hard-dress", "4"]) == 0
+    c = seen["cfg"]
+    assert (c.n_skirt, c.n_dress, c.n_hard_skirt, c.n_hard_dress, c.n_upper) == (3, 2, 1, 4, 1)
+    assert main(["data", "make", "--config", "tiny", "--out", str(tmp_path)]) == 0
+    assert seen["cfg"] == CONFIGS["tiny"]

@@ -1,7 +1,7 @@
 """``index.json``: the list of sequences of a dataset folder.
 
 Layout: ``{"format": "dig-drape-v1", "sequences": [{"id", "class", "family", "split", "num_frames"}, ...],
-"config": {...}}`` with ``class`` in {upper, lower} and ``split`` in {train, test_hard}.
+"config": {...}}`` with ``class`` in {upper, lower, dress} and ``split`` in {train, test_hard}.
 TEST EASY is not stored: it is the last 10 % of the frames of each train sequence
 (:func:`easy_split_frames`).
 """
