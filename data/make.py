@@ -4,7 +4,8 @@ The run is planned up front from the config (every sequence's garment, body shap
 follow from the seed), so an interrupted run resumes with exactly the same plan: a sequence is
 written into ``DIR/.tmp_<id>/`` and renamed to ``DIR/<id>/`` once its ``DONE`` marker is in;
 completed sequences are skipped and half-written ones are redone. ``index.json`` lists the
-completed sequences in plan order and is rewritten (atomically) after each one.
+completed sequences in plan order and is rewritten (atomically) after each one, with
+``summary.json``: per family, the sequences, frames and dropped frames by reason.
 
 Splits: ``train`` sequences use training garments on motions of the training CMU subjects;
 ``test_hard`` sequences use unseen garments on motions of the held-out subjects
@@ -244,6 +245,44 @@ def _worker_make(job) -> tuple[str, dict]:
     return entry["id"], seq.meta
 
 
+def dataset_summary(out: Path, entries: list[dict]) -> dict:
+    """Per-family totals over the completed sequences among ``entries`` (plan order), from their
+    ``meta.json``: what ``summary.json`` holds and `dig data make` prints at the end.
+
+    Returns:
+        ``{"families": {family: {"class", "sequences", "requested_frames", "recorded_frames",
+        "dropped_frames": {reason: count}, "retried_sequences"}}}``; the reasons are the drape's
+        (:class:`data.drape.DrapeResult`), each family listing those its sequences record;
+        ``retried_sequences`` counts those kept from a later motion (too few frames on the first).
+    """
+    fams: dict[str, dict] = {}
+    for e in entries:
+        d = out / e["id"]
+        if not (d / "DONE").is_file():
+            continue
+        m = json.loads((d / "meta.json").read_text())
+        t = fams.setdefault(e["family"], {"class": e["class"], "sequences": 0, "requested_frames": 0,
+                                          "recorded_frames": 0, "dropped_frames": {}, "retried_sequences": 0})
+        t["sequences"] += 1
+        t["requested_frames"] += int(m["requested_frames"])
+        t["recorded_frames"] += int(m["recorded_frames"])
+        for reason, n in m["dropped_frames"].items():
+            t["dropped_frames"][reason] = t["dropped_frames"].get(reason, 0) + int(n)
+        t["retried_sequences"] += int(m.get("motion", {}).get("attempt", 0) > 0)
+    return {"families": fams}
+
+
+def summary_lines(summary: dict) -> list[str]:
+    """One line per family of :func:`dataset_summary`, e.g. ``skirt (lower): 3 sequences, 150/156
+    frames, dropped inside 4, far 2``."""
+    out = []
+    for fam, t in summary["families"].items():
+        drops = ", ".join(f"{r} {n}" for r, n in t["dropped_frames"].items() if n) or "none"
+        out.append(f"  {fam} ({t['class']}): {t['sequences']} sequences, {t['recorded_frames']}/"
+                   f"{t['requested_frames']} frames, dropped {drops}, {t['retried_sequences']} on a later motion")
+    return out
+
+
 def check_resumable(cfg_path: Path, config: dict) -> None:
     """Raise ValueError unless a folder whose ``config.json`` is ``cfg_path`` (if any) can go on with
     ``config`` (``{"make": config_json(cfg), "drape": ...}``): the same settings, counts raised or equal."""
@@ -311,6 +350,7 @@ def make_dataset(out: str | Path = DEFAULT_OUT, cfg: MakeConfig = CONFIGS["defau
             shutil.rmtree(final)
         tmp.rename(final)
         save_index(out / "index.json", index_entries(), config)
+        atomic_json(out / "summary.json", dataset_summary(out, entries), indent=1)
         tqdm.write(f"{seq_id}: {m['recorded_frames']}/{m['requested_frames']} frames, "
                    f"{m['seconds_per_frame']:.2f} s/frame, dropped {m['dropped_frames']}, "
                    f"inside mean {100 * (m['interpenetration']['mean'] or 0):.2f} %")
@@ -336,6 +376,10 @@ def make_dataset(out: str | Path = DEFAULT_OUT, cfg: MakeConfig = CONFIGS["defau
         frames_bar.close()
     done = index_entries()
     save_index(out / "index.json", done, config)
+    summary = dataset_summary(out, entries)
+    atomic_json(out / "summary.json", summary, indent=1)
     log(f"dig data make: {len(done)} sequences, {sum(d['num_frames'] for d in done)} frames in {out} "
-        f"({time.perf_counter() - t_start:.0f} s this run)")
+        f"({time.perf_counter() - t_start:.0f} s this run); per family (summary.json):")
+    for line in summary_lines(summary):
+        log(line)
     return done

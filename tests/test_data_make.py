@@ -225,3 +225,62 @@ def test_make_command_passes_the_skirt_and_dress_counts(monkeypatch, tmp_path):
     assert (c.n_skirt, c.n_dress, c.n_hard_skirt, c.n_hard_dress, c.n_upper) == (3, 2, 1, 4, 1)
     assert main(["data", "make", "--config", "tiny", "--out", str(tmp_path)]) == 0
     assert seen["cfg"] == CONFIGS["tiny"]
+
+
+def test_summary_totals_drop_reasons_per_family(tmp_path):
+    """summary.json's per-family totals of hand-written sequence records (done ones only)."""
+    import dataclasses
+
+    from data.make import dataset_summary, summary_lines
+
+    cfg = dataclasses.replace(CONFIGS["tiny"], n_upper=2, n_lower=2, n_skirt=2, n_dress=1)
+    entries = plan(cfg)
+    drops = {"train_upper_000_tshirt": {"blowup": 1, "inside": 0, "far": 0},
+             "train_upper_001_longsleeve": {"blowup": 0, "inside": 2, "far": 0},
+             "train_lower_000_trousers": {"blowup": 0, "inside": 0, "far": 3},
+             "train_lower_000_skirt": {"blowup": 0, "inside": 1, "far": 0, "between_legs": 2},
+             "train_lower_001_skirt": {"blowup": 0, "inside": 0, "far": 1, "between_legs": 1},
+             "train_dress_000_dress": {"blowup": 0, "inside": 0, "far": 0, "between_legs": 0}}
+    for e in entries:
+        d = tmp_path / e["id"]
+        d.mkdir()
+        n = drops.get(e["id"], {"blowup": 5, "inside": 5, "far": 5})
+        meta = {"requested_frames": 5, "recorded_frames": 5 - sum(n.values()), "dropped_frames": n,
+                "motion": {"attempt": int(e["id"] == "train_lower_001_skirt")}}
+        (d / "meta.json").write_text(json.dumps(meta))
+        if e["id"] in drops:  # train_lower_001_shorts has no DONE: not counted
+            (d / "DONE").write_text("")
+    fams = dataset_summary(tmp_path, entries)["families"]
+    assert list(fams) == ["tshirt", "trousers", "skirt", "dress", "longsleeve"]  # plan order
+    assert fams["skirt"] == {"class": "lower", "sequences": 2, "requested_frames": 10, "recorded_frames": 5,
+                             "dropped_frames": {"blowup": 0, "inside": 1, "far": 1, "between_legs": 3},
+                             "retried_sequences": 1}
+    assert fams["trousers"]["dropped_frames"] == {"blowup": 0, "inside": 0, "far": 3}
+    assert fams["trousers"]["sequences"] == 1 and "shorts" not in fams
+    assert fams["dress"]["class"] == "dress" and fams["dress"]["recorded_frames"] == 5
+    lines = summary_lines({"families": fams})
+    assert "  skirt (lower): 2 sequences, 5/10 frames, dropped inside 1, far 1, between_legs 3, 1 on a later motion" \
+        in lines
+    assert "  dress (dress): 1 sequences, 5/5 frames, dropped none, 0 on a later motion" in lines
+
+
+def test_tiny_skirt_plan_writes_its_family_summary(tmp_path):
+    """A tiny plan of one skirt (5 procedural frames) through make_dataset: summary.json and the
+    printed lines hold the skirt family's totals, equal to the sequence's own record."""
+    import dataclasses
+
+    from data.make import make_dataset
+
+    cfg = dataclasses.replace(CONFIGS["tiny"], n_upper=0, n_lower=0, n_skirt=1)
+    out, printed = tmp_path / "ds", []
+    make_dataset(out, cfg, log=printed.append)
+    assert [e["id"] for e in load_index(out)] == ["train_lower_000_skirt"]
+    seq = load_sequence(out / "train_lower_000_skirt")
+    assert seq.garment["family"] == "skirt" and seq.garment["class"] == "lower"
+    fams = json.loads((out / "summary.json").read_text())["families"]
+    assert list(fams) == ["skirt"]
+    t = fams["skirt"]
+    assert t["dropped_frames"] == seq.meta["dropped_frames"]
+    assert (t["sequences"], t["recorded_frames"], t["requested_frames"]) == (1, seq.num_frames, cfg.frames)
+    assert t["recorded_frames"] + sum(t["dropped_frames"].values()) == cfg.frames
+    assert any(line.startswith("  skirt (lower): 1 sequences") for line in printed)
