@@ -721,7 +721,7 @@ def test_part_term_raises_an_arm_the_silhouette_alone_leaves_down(anny_body):
     """A raised left arm, the trunk placed and the arm starting in the rest pose: its hand's
     part region pulls the hand up to it in the body stage; with w_parts 0 the same iterations
     leave it more than twice as far (the silhouette's gradient reaches the arm only along its edges). The
-    part term enters from the body stage on."""
+    part term enters in the body stage only (by default)."""
     from fitting.labels import to_dig_labels
     from fitting.part_keypoints import part_regions
     from fitting.synthetic import render_label_map
@@ -750,6 +750,7 @@ def test_part_term_raises_an_arm_the_silhouette_alone_leaves_down(anny_body):
             o = anny_body(f.params.betas, f.params.pose, f.params.transl)
             assert "parts" in f.loss("body", o, f.coarse_target)[1]
             assert "parts" not in f.loss("global", o, f.coarse_target)[1]
+            assert "parts" not in f.loss("garments", o, f.target)[1]
         f._run_stage("body", 20, 0, [0, 20, 0])
         with torch.no_grad():
             j = anny_body(f.params.betas, f.params.pose, f.params.transl).joints[0, hand]

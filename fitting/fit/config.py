@@ -99,7 +99,7 @@ class LossWeights:
             geometrically to ``keypoint_sigma`` over the ``global`` and ``body`` stages, so a
             far keypoint first pulls like a quadratic (a limb on the wrong side is freed);
             0: off. (Default: 0.1)
-        w_parts: from the ``body`` stage on, the part term: each pixel of the parser's face,
+        w_parts: in the ``body`` stage, the part term: each pixel of the parser's face,
             arm, leg and shoe regions near the image of that body part
             (:func:`fitting.fit.objective.part_term`, robust at the keypoint term's scale);
             0: off. (Default: 1.0)
@@ -108,6 +108,8 @@ class LossWeights:
             keypoint term's final scale, a region pulls only the part that is already near it:
             a neighbour's arm given to the wrong person by the split, or a face seen from the
             side, does not drag a limb across the body. (Default: 0.02)
+        parts_in_garments: the part term in the ``garments`` stage too; there the per-class
+            IoU places the body against the garments' edges as well. (Default: False)
         w_pose_prior: the pose prior's energy E(θ) (``pose_space='angles'``). (Default: 0.02)
         w_shape_prior: the shape prior's energy E(β). (Default: 0.01)
         w_latent: ‖z − z̄‖² of each garment code, z̄ the code the latent search chose. (Default: 0.05)
@@ -125,6 +127,7 @@ class LossWeights:
     keypoint_sigma_start: float = 0.1
     w_parts: float = 1.0
     part_sigma: float = 0.02
+    parts_in_garments: bool = False
     w_pose_prior: float = 0.02
     w_shape_prior: float = 0.01
     w_latent: float = 0.05

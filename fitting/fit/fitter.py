@@ -290,7 +290,8 @@ class Fitter(GarmentSurfaces, LatentSearch, LimbMoves, PoseBranches):
             stage != "garments" and bool(self.garments) and c.body_free_under_garments))
         if self._kp_names is not None and c.w_keypoints > 0:
             terms["keypoints"] = self.keypoint_term(out, stage)
-        if self._parts is not None and c.w_parts > 0 and stage != "global":
+        if self._parts is not None and c.w_parts > 0 and (stage == "body" or (stage == "garments"
+                                                                          and c.parts_in_garments)):
             terms["parts"] = self.part_term(out)
         if stage == "global" and self._facing > 0:
             terms["facing"] = self.facing_term()

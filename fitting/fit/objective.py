@@ -2,7 +2,7 @@
 
     L = Σ_c L_IoU(render_c, S_c) + w_sil L_IoU(person) + w_kp L_kp + w_pose E_pose(θ)
         + w_shape E_shape(β) + w_z ‖z − z̄‖² (+ w_facing sin²(yaw) in the ``global`` stage)
-        (+ w_parts L_parts, the parser's part regions, from the ``body`` stage on)
+        (+ w_parts L_parts, the parser's part regions, in the ``body`` stage)
 
 :meth:`fitting.fit.Fitter.loss` assembles them per stage.
 """
