@@ -11,7 +11,8 @@ and the first pose of the motion, then one recorded frame per motion pose. Each 
 is first carried by the body's blended bone motion (``DrapeConfig.carry``), then simulated. Each recorded frame is checked; frames where the solver
 blew up (NaN, an edge stretched beyond ``max_stretch``), where more than ``max_inside`` of the
 garment vertices are inside the posed body, or where a vertex is farther than ``max_distance``
-from it are dropped and counted by reason.
+from it are dropped and counted by reason; a skirt's or dress's also where the cloth does not go
+round both thighs or is caught between them (:func:`skirt_drop_reason`).
 """
 from __future__ import annotations
 
@@ -45,6 +46,12 @@ class DrapeConfig:
             is dropped ('far'): cloth that exploded without NaNs or over-stretched edges.
         collide_every_substep: re-detect contacts before each substep (else once per frame); cloth
             that moves more than the contact gap within a frame otherwise passes into the body.
+        leg_band, leg_sectors, max_gap_open: a skirt's or dress's checks (``drape_sequence``'s
+            ``skirt``; :func:`skirt_drop_reason`): the cloth within ``leg_band`` (m) of a level's
+            height must fill all ``leg_sectors`` angular sectors round each thigh ('leg_outside'
+            otherwise) and round all but ``max_gap_open`` of the points across the gap between
+            the thighs ('between_legs' otherwise). An A-line skirt walking (CMU 07_01) leaves at
+            most 1 of a level's 5 gap points open, where a front fold dips between the legs.
         carry: fraction of the body's own motion that carries the cloth each substep, before the
             solver resolves gravity, stretch and contact: every cloth vertex is moved by the change
             of its blended bone transform (weights of its 16 closest body vertices in the rest
@@ -74,6 +81,9 @@ class DrapeConfig:
     max_distance: float = 0.3
     collide_every_substep: bool = True
     carry: float = 1.0
+    leg_band: float = 0.03
+    leg_sectors: int = 8
+    max_gap_open: float = 0.5
 
 
 @dataclass
@@ -84,7 +94,8 @@ class DrapeResult:
         garment_vertices: (T, N, 3) float32 kept frames, template topology.
         betas: (T, B); pose: (T, J, 3); transl: (T, 3) — the body of each kept frame.
         frame_index: (T,) index of each kept frame in the requested motion.
-        dropped: reason → count ('blowup', 'inside', 'far').
+        dropped: reason → count ('blowup', 'inside', 'far'; a skirt's or dress's also
+            'leg_outside', 'between_legs').
         inside_fraction: (T,) fraction of garment vertices inside the body, per kept frame.
         deep_inside_fraction: (T,) fraction deeper than ``DrapeConfig.inside_depth``, per kept frame.
         seconds_per_frame: wall time per simulated frame (settle frames included).
@@ -137,6 +148,67 @@ def random_betas(seed: int, num_betas: int = 6, std: float = 0.8, clip: float = 
     return torch.from_numpy(np.clip(rng.normal(0.0, std, num_betas), -clip, clip).astype(np.float32))
 
 
+# the joints of the thigh bones (hip → knee) that a skirt's checks measure from
+THIGH_JOINTS = ("LeftUpLeg", "LeftLeg", "RightUpLeg", "RightLeg")
+
+
+def enclosed(q: np.ndarray, points: np.ndarray, band: float = 0.03, sectors: int = 8) -> np.ndarray:
+    """(M,) bool: whether cloth ``q`` (N, 3) goes round each of ``points`` (M, 3) horizontally: the
+    cloth within ``band`` of the point's height, seen from the point, fills each of ``sectors``
+    equal angular sectors of the horizontal plane."""
+    q = np.asarray(q, dtype=np.float64)
+    out = np.zeros(len(points), bool)
+    for i, c in enumerate(np.asarray(points, dtype=np.float64)):
+        ring = q[np.abs(q[:, 1] - c[1]) < band]
+        ang = np.arctan2(ring[:, 2] - c[2], ring[:, 0] - c[0])
+        out[i] = len(np.unique(np.floor((ang + np.pi) / (2 * np.pi / sectors)).astype(int) % sectors)) == sectors
+    return out
+
+
+def leg_levels(q: np.ndarray, hem: np.ndarray, joints: dict[str, np.ndarray], band: float = 0.03,
+               levels: tuple[float, ...] = (0.3, 0.5, 0.7), gap: tuple[float, ...] = (0.3, 0.4, 0.5, 0.6, 0.7)
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The points a skirt must go round, per level: each thigh bone's point and points across the gap.
+
+    A level is a height ``t`` of the way from the hip joints down to the knee joints (``joints``:
+    name → (3,) posed LeftUpLeg, LeftLeg, RightUpLeg, RightLeg), averaged over the two legs; one
+    less than ``band`` above the hem's highest point (``hem``: its vertex indices in ``q``) is
+    left out. Returns (L, 2, 3) the two bones' points at each kept level's height and (L, G, 3) the
+    points at fractions ``gap`` of the way from the left bone's point to the right one's.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    a = [np.asarray(joints[f"{s}UpLeg"], dtype=np.float64) for s in ("Left", "Right")]
+    b = [np.asarray(joints[f"{s}Leg"], dtype=np.float64) for s in ("Left", "Right")]
+    top = q[hem, 1].max() + band
+    bones, across = [], []
+    for t in levels:
+        y = np.mean([a[i][1] + t * (b[i][1] - a[i][1]) for i in range(2)])
+        if y < top:
+            continue
+        c = np.stack([a[i] + (y - a[i][1]) / (b[i][1] - a[i][1]) * (b[i] - a[i]) for i in range(2)])
+        bones.append(c)
+        across.append(np.stack([c[0] + g * (c[1] - c[0]) for g in gap]))
+    return np.reshape(bones, (-1, 2, 3)), np.reshape(across, (-1, len(gap), 3))
+
+
+def skirt_drop_reason(q: np.ndarray, hem: np.ndarray, joints: dict[str, np.ndarray],
+                      cfg: DrapeConfig) -> str | None:
+    """Why a frame of a skirt or dress (cloth ``q`` (N, 3), ``hem`` its hem loop's indices, posed
+    ``joints`` name → (3,)) is dropped, or None: 'leg_outside' when a thigh bone's point at some
+    level of :func:`leg_levels` is not :func:`enclosed` by the cloth (cloth wrapped onto one leg,
+    or ridden up), 'between_legs' when at some level more than ``cfg.max_gap_open`` of the points
+    across the gap between the thighs lie outside it (cloth caught between the legs)."""
+    bones, across = leg_levels(q, hem, joints, cfg.leg_band)
+    if not len(bones):
+        return None
+    if not enclosed(q, bones.reshape(-1, 3), cfg.leg_band, cfg.leg_sectors).all():
+        return "leg_outside"
+    shut = enclosed(q, across.reshape(-1, 3), cfg.leg_band, cfg.leg_sectors).reshape(across.shape[:2])
+    if (1.0 - shut.mean(1)).max() > cfg.max_gap_open:
+        return "between_legs"
+    return None
+
+
 def _settle_schedule(betas: torch.Tensor, first_pose: torch.Tensor, n: int,
                      start_betas: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Body parameters for the settle frames: smooth-step from (β_start, 0) to (β, θ_first).
@@ -153,7 +225,7 @@ def _settle_schedule(betas: torch.Tensor, first_pose: torch.Tensor, n: int,
 def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, body, betas: torch.Tensor,
                    poses: torch.Tensor, cfg: DrapeConfig = DrapeConfig(), progress=None,
                    rest_vertices: np.ndarray | None = None, pinned: np.ndarray | None = None,
-                   start_betas: torch.Tensor | None = None) -> DrapeResult:
+                   start_betas: torch.Tensor | None = None, skirt: bool = False) -> DrapeResult:
     """Drape a canonical garment while the body changes shape, then moves through ``poses``.
 
     Args:
@@ -170,6 +242,8 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
             :func:`data.garments.belt_vertices`): skinned with the weights and shape displacement of
             their closest body vertex, interpolated linearly over the substeps.
         start_betas: (B,) the body shape the garment was made on (default zeros: the mean body).
+        skirt: the garment hangs round both legs (a skirt or dress): a recorded frame is also
+            dropped by :func:`skirt_drop_reason`; its hem is the template's lowest boundary loop.
 
     Returns:
         :class:`DrapeResult` with the kept frames (transl is zero: the pelvis stays at the origin).
@@ -244,6 +318,12 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
     query = MeshQuery(rest, faces_b)
     kept, kept_idx, inside_frac, deep_frac = [], [], [], []
     dropped = {"blowup": 0, "inside": 0, "far": 0}
+    if skirt:
+        from data.garments import boundary_loops
+
+        dropped.update(leg_outside=0, between_legs=0)
+        hem = min(boundary_loops(tf), key=lambda lp: tv[lp, 1].mean())
+        thigh_j = bo.joints[:, [body.joint_index(n) for n in THIGH_JOINTS]].numpy()
     good_q = s0.particle_q.numpy().copy()
     wm = body_mesh.mesh  # the warp mesh the collision pipeline reads
     t0 = time.perf_counter()
@@ -298,6 +378,8 @@ def drape_sequence(template_vertices: np.ndarray, template_faces: np.ndarray, bo
                     dropped["inside"] += 1
                 elif float(c.distance.max()) > cfg.max_distance:
                     dropped["far"] += 1
+                elif skirt and (why := skirt_drop_reason(q, hem, dict(zip(THIGH_JOINTS, thigh_j[k])), cfg)):
+                    dropped[why] += 1
                 else:
                     kept.append(q.astype(np.float32))
                     kept_idx.append(rec)

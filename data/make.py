@@ -41,7 +41,7 @@ from data.garments import (DRESS_FAMILIES, LOWER_FAMILIES, SKIRT_FAMILIES, UPPER
 from dig_models.files import atomic_json
 
 # settings added after a folder was started that leave its complete sequences as they are
-RESUME_DEFAULTS = {"drape": ("max_distance",), "make": ("min_frames",)}
+RESUME_DEFAULTS = {"drape": ("max_distance", "leg_band", "leg_sectors", "max_gap_open"), "make": ("min_frames",)}
 GROWABLE = ("n_upper", "n_lower", "n_hard_upper", "n_hard_lower",  # counts a rerun may raise
             "n_skirt", "n_dress", "n_hard_skirt", "n_hard_dress")
 # counts added with skirts and dresses: left out of config.json while 0, so a folder made without
@@ -199,7 +199,8 @@ def _make_one(entry: dict, cfg: MakeConfig, body, corpora, drape_cfg: DrapeConfi
         if bar is not None:
             bar.reset(total=drape_cfg.settle_frames + len(poses_k))
         r = drape_sequence(v, f, body, betas, poses_k, drape_cfg, progress=(lambda k: bar.update(1)) if bar else None,
-                           pinned=belt_vertices(v, f, params), start_betas=betas)
+                           pinned=belt_vertices(v, f, params), start_betas=betas,
+                           skirt=params.family in SKIRT_FAMILIES + DRESS_FAMILIES)
         if res is None or len(r.frame_index) > len(res.frame_index):
             res, poses, motion_info = r, poses_k, {**info_k, "attempt": attempt}
         if len(res.frame_index) >= min(cfg.min_frames, cfg.frames):

@@ -211,6 +211,10 @@ def test_a_folder_made_without_skirts_grows_by_skirts_and_refuses_to_shrink(tmp_
         check_resumable(path, {"make": config_json(old), "drape": drape})
     with pytest.raises(ValueError, match="another config"):
         check_resumable(path, {"make": config_json(dataclasses.replace(grown, frames=6)), "drape": drape})
+    # a folder started before the skirt's drape checks existed resumes with them at their defaults
+    before = {k: v for k, v in drape.items() if k not in ("leg_band", "leg_sectors", "max_gap_open")}
+    path.write_text(json.dumps({"make": config_json(old), "drape": before}))
+    check_resumable(path, {"make": config_json(old), "drape": drape})
 
 
 def test_make_command_passes_the_skirt_and_dress_counts(monkeypatch, tmp_path):
@@ -281,6 +285,7 @@ def test_tiny_skirt_plan_writes_its_family_summary(tmp_path):
     assert list(fams) == ["skirt"]
     t = fams["skirt"]
     assert t["dropped_frames"] == seq.meta["dropped_frames"]
+    assert set(t["dropped_frames"]) == {"blowup", "inside", "far", "leg_outside", "between_legs"}  # a skirt's checks
     assert (t["sequences"], t["recorded_frames"], t["requested_frames"]) == (1, seq.num_frames, cfg.frames)
     assert t["recorded_frames"] + sum(t["dropped_frames"].values()) == cfg.frames
     assert any(line.startswith("  skirt (lower): 1 sequences") for line in printed)

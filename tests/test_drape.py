@@ -152,8 +152,9 @@ def test_walking_leaves_an_aline_skirt_around_both_legs(body):
     params = G.GarmentParams(family="skirt", flare=0.5, skirt_length=0.8, looseness=0.015, waist_band=0.5)
     v, f = G.make_garment(params)
     cfg = dataclasses.replace(D.DrapeConfig(), settle_frames=12)
-    res = D.drape_sequence(v, f, body, torch.zeros(6), poses, cfg, pinned=G.belt_vertices(v, f, params))
-    assert len(res.frame_index) == len(poses) and not any(res.dropped.values())
+    res = D.drape_sequence(v, f, body, torch.zeros(6), poses, cfg, pinned=G.belt_vertices(v, f, params), skirt=True)
+    assert len(res.frame_index) == len(poses)
+    assert res.dropped == {"blowup": 0, "inside": 0, "far": 0, "leg_outside": 0, "between_legs": 0}
     assert res.inside_fraction.max() < 0.01
     with torch.no_grad():
         out = body(None, poses[-1:])
@@ -176,3 +177,58 @@ def test_walking_leaves_an_aline_skirt_around_both_legs(body):
     thighs = (q[:, 1] < hip_y - 0.05) & (q[:, 1] > max(k[1] for k in knees.values()))
     inside = MeshQuery(posed, body.faces.numpy()).contains(q)
     assert thighs.sum() > 100 and not (inside & thighs).any()
+    # the same frame with the cloth below the crotch wrapped onto the left thigh (a 9 cm tube round
+    # its bone, each vertex at its height and its angle round the hips' midpoint) is dropped
+    joints = {n: J[body.joint_index(n)] for n in D.THIGH_JOINTS}
+    assert D.skirt_drop_reason(q, hem, joints, cfg) is None
+    a, b = joints["LeftUpLeg"], joints["LeftLeg"]
+    low = q[:, 1] < a[1] + 0.25 * (b[1] - a[1])
+    t = (q[low, 1] - a[1]) / (b[1] - a[1])
+    mid = 0.5 * (joints["LeftUpLeg"] + joints["RightUpLeg"])
+    angle = np.arctan2(q[low, 2] - mid[2], q[low, 0] - mid[0])
+    wrapped = q.astype(np.float64).copy()
+    wrapped[low, 0] = a[0] + t * (b[0] - a[0]) + 0.09 * np.cos(angle)
+    wrapped[low, 2] = a[2] + t * (b[2] - a[2]) + 0.09 * np.sin(angle)
+    assert D.skirt_drop_reason(wrapped, hem, joints, cfg) == "leg_outside"
+    bones, across = D.leg_levels(wrapped, hem, joints, cfg.leg_band)
+    assert len(bones) == 3  # levels 0.3, 0.5 and 0.7 of the thigh lie above the hem
+    assert D.enclosed(wrapped, bones[:, 0]).all() and not D.enclosed(wrapped, bones[1:, 1]).any()
+
+
+def test_skirt_checks_pass_skirts_and_catch_trousers_and_a_bare_leg(body):
+    # on the canonical body: skirts' and a dress's templates pass a skirt's checks; a pair of
+    # trousers, each leg in its own tube below the crotch, leaves the gap between the thighs
+    # outside the cloth ('between_legs'); trousers with the right leg cut off below the crotch,
+    # draped under a skirt's checks, leave that thigh outside the cloth in every frame
+    torch.set_num_threads(1)
+    cb = G.canonical_body()
+    joints = {n: cb.joints[n] for n in D.THIGH_JOINTS}
+    cfg = D.DrapeConfig()
+
+    def hem(v, f):
+        return min(G.boundary_loops(f), key=lambda lp: v[lp, 1].mean())
+
+    for p in (G.GarmentParams(family="skirt", flare=0.0, skirt_length=1.0, looseness=0.0),  # pencil, ankle
+              G.GarmentParams(family="skirt", flare=1.0, skirt_length=0.0, looseness=0.03),  # flared mini
+              G.sample_params("dress", 7)):
+        v, f = G.make_garment(p)
+        assert len(D.leg_levels(v, hem(v, f), joints)[0]) >= 1, p
+        assert D.skirt_drop_reason(v, hem(v, f), joints, cfg) is None, p
+    v, f = G.make_garment(G.sample_params("trousers", 0))
+    assert D.skirt_drop_reason(v, hem(v, f), joints, cfg) == "between_legs"
+    bones, across = D.leg_levels(v, hem(v, f), joints)
+    assert D.enclosed(v, bones.reshape(-1, 3)).all()  # each leg is in its own tube
+    # the shell bridges the thighs just below the crotch; at 0.7 of the thigh each leg has its own
+    # tube and the middle of the gap between them (0.4 to 0.6 of the way across) lies outside the cloth
+    assert not D.enclosed(v, across[-1, 1:-1]).any()
+    a, b = joints["RightUpLeg"], joints["RightLeg"]
+    c = v[f].mean(1)
+    keep = ~((c[:, 0] < 0) & (c[:, 1] < a[1] + 0.25 * (b[1] - a[1])))
+    used = np.unique(f[keep])
+    remap = np.full(len(v), -1)
+    remap[used] = np.arange(len(used))
+    v1, f1 = v[used], remap[f[keep]]
+    assert D.skirt_drop_reason(v1, hem(v1, f1), joints, cfg) == "leg_outside"
+    poses = D.procedural_motion(2, 1, list(body.joint_names), amplitude=0.2)
+    res = D.drape_sequence(v1, f1, body, torch.zeros(6), poses, dataclasses.replace(cfg, settle_frames=1), skirt=True)
+    assert res.dropped == {"blowup": 0, "inside": 0, "far": 0, "leg_outside": 2, "between_legs": 0}
