@@ -18,6 +18,11 @@ apart, y up, facing +z, pelvis at the origin), measured once:
 ``lower`` (trousers, shorts) covers the waist to the ankles and both legs: center
 (0, −0.30, 0.05), scale 0.62 → y ∈ [−0.92, 0.32]. With both scales 0.62 m, a 256³ grid over
 [-1, 1]³ has a step of 2·0.62/255 ≈ 4.9 mm.
+``dress`` (data.skirts: a bodice with a skirt, knee to ankle) covers the neck to the ankles and
+the widest flared hem (0.55 m from the skirt's axis, data.garments' skirt_max_radius) with its
+long sleeves: center (0, −0.10, 0), scale 0.72 → y ∈ [−0.82, 0.62], x, z ∈ [−0.72, 0.72]; its
+256³ step is 5.6 mm. The widest, longest, loosest dresses reach 0.90 of it as neutral-shape
+templates (y from −0.74 to 0.55 m, |x| ≤ 0.57, |z| ≤ 0.54 m), 1.35–1.44 of the upper or lower cube.
 """
 from __future__ import annotations
 
@@ -47,16 +52,19 @@ class GarmentSpace:
 GARMENT_SPACES: dict[str, GarmentSpace] = {
     "upper": GarmentSpace(center=(0.0, 0.15, 0.05), scale=0.62),
     "lower": GarmentSpace(center=(0.0, -0.30, 0.05), scale=0.62),
+    "dress": GarmentSpace(center=(0.0, -0.10, 0.0), scale=0.72),
 }
-GARMENT_CLASSES = tuple(GARMENT_SPACES)
+# the classes with trained models: what the training and evaluation commands go through; a dress
+# has its canonical box before it has models
+GARMENT_CLASSES = ("upper", "lower")
 
 
 def garment_space(garment_class: str) -> GarmentSpace:
-    """The :class:`GarmentSpace` of ``'upper'`` or ``'lower'``."""
+    """The :class:`GarmentSpace` of ``'upper'``, ``'lower'`` or ``'dress'``."""
     try:
         return GARMENT_SPACES[garment_class]
     except KeyError:
-        raise ValueError(f"unknown garment class {garment_class!r}; expected one of {', '.join(GARMENT_CLASSES)}") from None
+        raise ValueError(f"unknown garment class {garment_class!r}; expected one of {', '.join(GARMENT_SPACES)}") from None
 
 
 def _center(points, gs: GarmentSpace):
@@ -70,7 +78,7 @@ def normalize(points, garment_class: str):
 
     Args:
         points: (..., 3) numpy array or torch tensor.
-        garment_class: ``'upper'`` or ``'lower'``.
+        garment_class: ``'upper'``, ``'lower'`` or ``'dress'``.
     Returns:
         (..., 3) of the same type.
     """

@@ -204,3 +204,28 @@ def test_widest_skirt_on_an_adult_body_fits_the_lower_cube_once_neutral():
     assert len(G.boundary_loops(f)) == 2 and 3000 <= len(v) <= 10000
     assert not MeshQuery(shaped.vertices, shaped.faces).contains(v).any()
     check_fits(neutral_shape(v, f, shaped.vertices, G.canonical_body().vertices), "lower", margin=0.035)
+
+
+def test_widest_dresses_fit_the_dress_box_once_neutral_and_no_other():
+    # the widest, longest, loosest long-sleeve dress, made on two adult bodies as `dig data make`
+    # makes it (the tallest hem: seed 16; the widest flare: seed 3) and on the mean body, fits the
+    # dress class's box as its neutral-shape template; none fits the upper or the lower cube
+    from data.cloth3d import neutral_shape
+    from data.make import body_shape
+    from dig_models.body import load_body_model
+    from dig_models.garment_space import GARMENT_CLASSES, check_fits, normalize
+
+    body = load_body_model("anny")
+    mean = G.canonical_body()
+    p = G.GarmentParams(family="dress", bodice="longsleeve", flare=1.0, skirt_length=1.0, looseness=0.035,
+                        sleeve_length=1.0, neckline=0.0, waist_height=1.0)
+    assert GARMENT_CLASSES == ("upper", "lower")  # the classes with models: a dress has none yet
+    for seed in (16, 3, None):
+        shaped = mean if seed is None else G.shaped_canonical_body(body_shape(seed, body), body)
+        v, f = G.make_garment(p, body=shaped)
+        vn = v if seed is None else neutral_shape(v, f, shaped.vertices, mean.vertices)
+        check_fits(vn, "dress", margin=0.035, name=f"dress on body {seed}")  # the SDF preprocessing's margin
+        assert np.abs(normalize(vn, "dress")).max() > 0.85  # the box is not far larger than it needs
+        for cls in ("upper", "lower"):
+            with pytest.raises(ValueError, match="does not fit"):
+                check_fits(vn, cls, margin=0.035)
