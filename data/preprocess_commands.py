@@ -1,7 +1,8 @@
 """`dig data preprocess DATA_DIR`: SDF samples and skinning targets for every finished sequence.
 
 For each ``DATA_DIR/<seq>/`` holding ``DONE``, ``template.obj`` and ``garment.json`` (with
-``class``: ``upper`` | ``lower``), it writes, each file atomically (temp name, then rename):
+``class``: ``upper`` | ``lower`` | ``dress``, each in its box of :mod:`dig_models.garment_space`),
+it writes, each file atomically (temp name, then rename):
 
 * ``sdf_samples.npz`` — X_s / X_v from M_clean (interpenetration-aware, :mod:`data.sdf_samples`);
 * ``sdf_samples_noproc.npz`` — the same from M_initial (the "w/o proc" ablation);
@@ -71,8 +72,10 @@ def _read_class(seq: Path) -> str:
         cls = json.loads(path.read_text()).get("class")
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not valid JSON ({e})") from None
-    if cls not in ("upper", "lower"):
-        raise ValueError(f"{path}: 'class' must be 'upper' or 'lower', got {cls!r}")
+    from dig_models.garment_space import GARMENT_SPACES
+
+    if cls not in GARMENT_SPACES:
+        raise ValueError(f"{path}: 'class' must be one of {', '.join(GARMENT_SPACES)}, got {cls!r}")
     return cls
 
 

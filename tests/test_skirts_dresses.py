@@ -229,3 +229,27 @@ def test_widest_dresses_fit_the_dress_box_once_neutral_and_no_other():
         for cls in ("upper", "lower"):
             with pytest.raises(ValueError, match="does not fit"):
                 check_fits(vn, cls, margin=0.035)
+
+
+def test_a_dress_sequence_preprocesses_into_the_dress_box(tmp_path):
+    # `dig data make --n-dress` writes dress-class sequences; `dig data preprocess` samples them in
+    # the dress box (a coarse 64³ grid here: the class and the box are what is checked)
+    from data.formats import SequenceData, save_sequence
+    from data.preprocess_commands import _finish, preprocess_sequence
+
+    p = DRESSES["longsleeve_fitted_knee"]  # inside the margin a 64³ grid's coarse steps leave
+    v, f = G.make_garment(p)
+    frames = {"garment_vertices": v[None].astype(np.float32), "betas": np.zeros((1, 6), np.float32),
+              "pose": np.zeros((1, 31, 3), np.float32), "transl": np.zeros((1, 3), np.float32),
+              "frame_index": np.arange(1)}
+    seq = tmp_path / "train_dress_000_dress"
+    save_sequence(seq, SequenceData(v, f, G.params_to_json(p), frames, {"id": seq.name, "split": "train", "fps": 30}))
+    rec = preprocess_sequence(seq, {"resolution": 64, "epsilon": 0.03, "mu": 0.002, "skin_samples": 16, "body": "anny"})
+    _finish(seq, rec)
+    assert rec["class"] == "dress" and rec["ir_clean_percent"] == 0.0
+    smp = np.load(seq / "sdf_samples.npz")
+    assert str(smp["garment_class"]) == "dress" and np.allclose(smp["center"], (0.0, -0.10, 0.0))
+    assert np.abs(smp["surface_points"]).max() < 1.0
+    (seq / "garment.json").write_text(json.dumps({**G.params_to_json(p), "class": "skirt"}))
+    with pytest.raises(ValueError, match="'class' must be one of upper, lower, dress"):
+        preprocess_sequence(seq, {"resolution": 64, "epsilon": 0.03, "mu": 0.002, "skin_samples": 16, "body": "anny"})
