@@ -171,8 +171,8 @@ def test_preprocess_command_writes_and_resumes(anny, tmp_path, capsys):
 def test_preprocess_command_bad_class(anny, tmp_path, capsys):
     from fitting.cli import main
 
-    root = _dataset(tmp_path / "ds", anny, classes=("dress",))
+    root = _dataset(tmp_path / "ds", anny, classes=("gown",))
     assert main(["data", "preprocess", str(root), "--resolution", "48", "--epsilon", "0.035"]) == 2
     err = capsys.readouterr().err
-    assert "seq_00/garment.json" in err and "'dress'" in err
+    assert "seq_00/garment.json" in err and "'gown'" in err
     assert not (root / "seq_00" / "preprocess.json").exists() and not (root / "seq_00" / "sdf_samples.npz").exists()
