@@ -20,12 +20,6 @@ import numpy as np
 from fitting.inputs import Keypoints
 from fitting.labels import UPPER
 
-# convention -> (body point, source ids of the region that places it)
-PART_POINTS = {
-    "cihp": (("nose", (13,)), ("LeftFingerBase", (14,)), ("RightFingerBase", (15,)), ("LeftFoot", (18,)), ("RightFoot", (19,))),
-    "atr": (("nose", (11,)), ("LeftFingerBase", (14,)), ("RightFingerBase", (15,)), ("LeftFoot", (9,)), ("RightFoot", (10,))),
-}
-PART_POINTS["lip"] = PART_POINTS["cihp"]
 PART_CONFIDENCE = 0.5
 # convention -> region name -> source ids; the names are those of PART_JOINTS
 PART_REGIONS = {
@@ -35,6 +29,12 @@ PART_REGIONS = {
             "left_foot": (9,), "right_foot": (10,)},
 }
 PART_REGIONS["lip"] = PART_REGIONS["cihp"]
+# body point -> the region that places it (keypoints_from_parts); the face first (faces_away)
+POINT_REGIONS = (("nose", "head"), ("LeftFingerBase", "left_arm"), ("RightFingerBase", "right_arm"),
+                 ("LeftFoot", "left_foot"), ("RightFoot", "right_foot"))
+# convention -> (body point, source ids of the region that places it)
+PART_POINTS = {conv: tuple((point, regions[region]) for point, region in POINT_REGIONS)
+               for conv, regions in PART_REGIONS.items()}
 # region name -> the joints whose vertices (by their largest skinning weight) show it, per body
 # model's joint names (Anny's, SMPL's); the arm's skin may be the upper arm too (sleeveless)
 PART_JOINTS = {

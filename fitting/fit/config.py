@@ -101,8 +101,8 @@ class LossWeights:
             0: off. (Default: 0.1)
         w_parts: in the ``body`` stage, the part term: each pixel of the parser's face,
             arm, leg and shoe regions near the image of that body part
-            (:func:`fitting.fit.objective.part_term`, robust at the keypoint term's scale);
-            0: off. (Default: 1.0)
+            (:func:`fitting.fit.objective.part_term`, robust at ``part_sigma``); 0: off.
+            (Default: 1.0)
         part_sigma: > 0: the part term's robust scale (fraction of the image diagonal), fixed;
             0: the keypoint term's, which starts wide (``keypoint_sigma_start``). Fixed at the
             keypoint term's final scale, a region pulls only the part that is already near it:
