@@ -771,3 +771,48 @@ def test_part_term_raises_an_arm_the_silhouette_alone_leaves_down(anny_body):
 
     with_parts, without = hand_error(1.0), hand_error(0.0)
     assert with_parts < 6.0 and without > 2 * with_parts, (with_parts, without)
+
+
+def test_outside_term_brings_the_body_onto_the_person(anny_body):
+    """The person with the left arm down, the fit starting with it held out to the side: 20 body
+    iterations with the outside term leave under 5 % of the body's vertices projecting more
+    than 2 px off the person, under half the share without it (the soft IoU is flat where a
+    limb lies wholly off the silhouette). The term acts in the global and body stages only
+    (by default)."""
+    from fitting.labels import to_dig_labels
+    from fitting.synthetic import render_label_map
+
+    cam = Camera(300.0, 300.0, 64.0, 64.0, 128, 128)
+    pose, transl = upright((0.0, 0.1, 4.0))
+    arm = anny_body.joint_index("LeftArm")
+    down = pose.clone()
+    down[0, arm] = torch.tensor([0.0, 0.0, -0.9])
+    with torch.no_grad():
+        out = anny_body(None, down, transl)
+    ids = render_label_map(MaskRenderer(cam, 20, 4), anny_body, out.vertices[0], {}, spp=8)
+    dig = to_dig_labels(ids, "cihp")
+    target = torch.from_numpy(np.stack([(dig == c).astype(np.float32) for c in (1, 2, 3)], -1))
+
+    def off_share(w_outside):
+        f = Fitter(anny_body, {}, target, cam, FitConfig(w_outside=w_outside, spp=2, limb_flip_at=0.0, w_parts=0.0),
+                   init={"transl": transl[0].numpy()})
+        f.params.pose.data[0, 0] = pose[0, 0]
+        f.params.pose.data[0, arm] = torch.tensor([0.0, 0.0, 1.0])  # held out, above the horizontal
+        for t in f.params.tensors().values():
+            t.requires_grad_(True)
+        if w_outside > 0:
+            o = anny_body(f.params.betas, f.params.pose, f.params.transl)
+            assert "outside" in f.loss("body", o, f.coarse_target)[1]
+            assert "outside" in f.loss("global", o, f.coarse_target)[1]
+            assert "outside" not in f.loss("garments", o, f.target)[1]
+        f._run_stage("body", 20, 0, [0, 20, 0])
+        with torch.no_grad():
+            v = anny_body(f.params.betas, f.params.pose, f.params.transl).vertices[0]
+            uv = cam.project(f._to_camera(v))
+            d = torch.nn.functional.grid_sample(f.outside_distance(f.target)[None, None],
+                                                (uv / 128.0 * 2.0 - 1.0)[None, None], align_corners=False,
+                                                padding_mode="border").flatten()
+        return float((d > 2.0 / math.hypot(128, 128)).float().mean())
+
+    with_term, without = off_share(5.0), off_share(0.0)
+    assert with_term < 0.05 and with_term < 0.5 * without, (with_term, without)

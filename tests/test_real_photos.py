@@ -375,3 +375,32 @@ def test_a_body_cut_below_the_chest_is_sized_from_its_head(anny_body):
     small_head[10:25, 58:72] = True
     assert float(initial_body(anny_body, tall, cam, head=small_head, cut_below=True).transl[0, 2]) == \
         pytest.approx(500.0 * 1.65 / 105)
+
+
+def test_outside_term_values_and_its_slope():
+    """D is the distance to the person (or to an unknown pixel) over the diagonal, 0 on both;
+    the term is w · the mean of D at the projected vertices: nothing for vertices on the
+    person or on unknown pixels, w D / V for one vertex off it, and its gradient moves that
+    vertex towards the person (the slope the soft IoU lacks off the silhouette)."""
+    from fitting.fit.objective import outside_distance, outside_term
+
+    h, w = 30, 40  # diagonal 50
+    target = torch.zeros(h, w, 3)
+    target[:, :10, 1] = 1.0  # the person: columns 0..9, labelled upper
+    known = torch.ones(h, w)
+    known[:, 35:] = 0.0  # beyond the photo
+    d = outside_distance(target, known)
+    assert float(d[:, :10].abs().max()) == 0.0 and float(d[:, 35:].abs().max()) == 0.0
+    assert float(d[5, 20]) == pytest.approx(11.0 / 50.0)
+    assert float(d[5, 30]) == pytest.approx(5.0 / 50.0)  # nearer to the unknown columns than to the person
+    assert float(d[5, 15]) == pytest.approx(6.0 / 50.0)
+
+    on = torch.tensor([[2.5, 5.5], [8.5, 20.5], [37.5, 12.5]])  # pixel centres: person, person, unknown
+    assert float(outside_term(on, d, 2.0)) == 0.0
+    uv = torch.cat([on, torch.tensor([[20.5, 5.5]])]).requires_grad_(True)
+    assert float(outside_term(uv.detach(), d, 2.0)) == pytest.approx(2.0 * (11.0 / 50.0) / 4, rel=1e-5)
+    outside_term(uv, d, 2.0).backward()
+    assert float(uv.grad[3, 0]) > 0.0  # descending moves it left, to the person
+    assert float(uv.grad[:3].abs().sum()) == 0.0
+    far = torch.tensor([[20.5, 80.5]])  # below the image: the border's value
+    assert float(outside_term(far, d, 1.0)) == pytest.approx(11.0 / 50.0, rel=1e-5)

@@ -116,6 +116,14 @@ class LossWeights:
             side, does not drag a limb across the body. (Default: 0.02)
         parts_in_garments: the part term in the ``garments`` stage too; there the per-class
             IoU places the body against the garments' edges as well. (Default: False)
+        w_outside: the mean distance (fraction of the diagonal) of the body's projected
+            vertices to the target person's pixels (:func:`fitting.fit.objective.outside_term`),
+            in the ``global`` and ``body`` stages:
+            the soft IoU does not say which way a limb lying off the silhouette should move
+            (an arm held out over the background or over a neighbour); 0: off. On
+            ``../shared/real_dev`` it raised the body IoU per person by 0.048 ± 0.025
+            (docs/results.md). (Default: 5.0)
+        outside_in_garments: the outside term in the ``garments`` stage too. (Default: False)
         w_pose_prior: the pose prior's energy E(θ) (``pose_space='angles'``). (Default: 0.02)
         w_shape_prior: the shape prior's energy E(β). (Default: 0.01)
         w_latent: ‖z − z̄‖² of each garment code, z̄ the code the latent search chose. (Default: 0.05)
@@ -134,6 +142,8 @@ class LossWeights:
     w_parts: float = 1.0
     part_sigma: float = 0.02
     parts_in_garments: bool = False
+    w_outside: float = 5.0
+    outside_in_garments: bool = False
     w_pose_prior: float = 0.02
     w_shape_prior: float = 0.01
     w_latent: float = 0.05

@@ -32,7 +32,8 @@ from fitting.fit.garment_surface import GarmentSurfaces, meshing_config
 from fitting.fit.latent_search import LatentSearch
 from fitting.fit.limb_moves import LimbMoves
 from fitting.fit.objective import (cosine_factor, facing_term, interpenetration, keypoint_sigma_schedule,
-                                   keypoint_term, latent_pose_prior_term, latent_term, part_term, silhouette_term)
+                                   keypoint_term, latent_pose_prior_term, latent_term, outside_distance, outside_term,
+                                   part_term, silhouette_term)
 from fitting.fit.placement import initial_body
 from fitting.fit.pose_branches import PoseBranches
 from fitting.fit.state import LABEL_OF, BodyParams, FitResult, GarmentState, LatentPose
@@ -76,6 +77,7 @@ class Fitter(GarmentSurfaces, LatentSearch, LimbMoves, PoseBranches):
         self.target = target
         self.known = None if known is None or bool((known >= 1).all()) else known.to(target.dtype)
         self._known_levels: dict[tuple[int, int], torch.Tensor] = {}
+        self._outside_levels: dict[tuple[int, int], torch.Tensor] = {}
         self.pose_prior, self.shape_prior = pose_prior, shape_prior
         self.keypoints = keypoints
         self.optimise_focal = optimise_focal
@@ -201,6 +203,14 @@ class Fitter(GarmentSurfaces, LatentSearch, LimbMoves, PoseBranches):
             self._known_levels[(h, w)] = k = k[..., None].contiguous()
         return masks * k
 
+    def outside_distance(self, target: torch.Tensor) -> torch.Tensor:
+        """:func:`fitting.fit.objective.outside_distance` of a level's (h, w, C) target (cached)."""
+        h, w = target.shape[:2]
+        d = self._outside_levels.get((h, w))
+        if d is None:
+            known = None if self.known is None else self.known_masks(target.new_ones(h, w, 1))
+            self._outside_levels[(h, w)] = d = outside_distance(target, known)
+        return d
 
     def current_pose(self) -> torch.Tensor:
         """The pose the body is posed with: ``params.pose`` (axis-angle), or with
@@ -305,6 +315,9 @@ class Fitter(GarmentSurfaces, LatentSearch, LimbMoves, PoseBranches):
         # where the body's surface is
         terms["silhouette"] = silhouette_term(masks, target, c.w_silhouette, ignore_garments=(
             stage != "garments" and bool(self.garments) and c.body_free_under_garments))
+        if c.w_outside > 0 and (stage != "garments" or c.outside_in_garments):
+            uv = self.camera.project(self._to_camera(out.vertices[0]))
+            terms["outside"] = outside_term(uv, self.outside_distance(self.target), c.w_outside)
         if self._kp_names is not None and c.w_keypoints > 0:
             terms["keypoints"] = self.keypoint_term(out, stage)
         if self._parts is not None and c.w_parts > 0 and (stage == "body" or (stage == "garments"

@@ -3,6 +3,7 @@
     L = Σ_c L_IoU(render_c, S_c) + w_sil L_IoU(person) + w_kp L_kp + w_pose E_pose(θ)
         + w_shape E_shape(β) + w_z ‖z − z̄‖² (+ w_facing sin²(yaw) in the ``global`` stage)
         (+ w_parts L_parts, the parser's part regions, in the ``body`` stage)
+        (+ w_outside L_out, the body's vertices' distance to the person's pixels)
 
 :meth:`fitting.fit.Fitter.loss` assembles them per stage.
 """
@@ -27,6 +28,37 @@ def silhouette_term(masks: torch.Tensor, target: torch.Tensor, weight: float,
         keep = 1.0 - target[..., 1:].amax(-1, keepdim=True)
         person_pred, person_tgt = person_pred * keep, person_tgt * keep
     return weight * soft_iou_loss(person_pred, person_tgt)
+
+
+def outside_distance(target: torch.Tensor, known: torch.Tensor | None = None) -> torch.Tensor:
+    """(H, W) distance of each pixel to the nearest pixel of the person (any class of the
+    (H, W, C) ``target`` above 0.5) or of an unknown pixel (``known`` < 0.5), as a fraction of
+    the image diagonal: 0 on the person and where the target says nothing."""
+    from scipy import ndimage
+
+    h, w = target.shape[:2]
+    free = target.amax(-1) > 0.5
+    if known is not None:
+        free |= known.reshape(h, w) < 0.5
+    if not bool(free.any()):
+        return target.new_zeros(h, w)
+    d = ndimage.distance_transform_edt(~free.cpu().numpy())
+    return torch.as_tensor(d / math.hypot(w, h), dtype=target.dtype)
+
+
+def outside_term(uv: torch.Tensor, distance: torch.Tensor, weight: float) -> torch.Tensor:
+    """``weight`` · mean over the body's vertices of D(π(v)), D the distance field of
+    :func:`outside_distance` sampled bilinearly at each projected vertex (beyond the image:
+    its border's value). Every vertex of a body lies inside the body's own silhouette, so each
+    should project onto the person or an unknown pixel. The soft IoU is flat in where a limb
+    lies once it is wholly off the silhouette (an arm held out over the background costs the
+    same at any angle), and its render gradient is sampled; this term slopes towards the person
+    and is exact. uv: (V, 2) pixels; distance: (H, W)."""
+    h, w = distance.shape
+    grid = torch.stack([uv[:, 0] / w * 2.0 - 1.0, uv[:, 1] / h * 2.0 - 1.0], -1)[None, None]
+    d = torch.nn.functional.grid_sample(distance[None, None], grid.to(distance.dtype), mode="bilinear",
+                                        padding_mode="border", align_corners=False)
+    return weight * d.mean()
 
 
 def keypoint_term(uv: torch.Tensor, xy: torch.Tensor, conf: torch.Tensor, image_size: tuple[int, int],
