@@ -809,10 +809,13 @@ def test_outside_term_brings_the_body_onto_the_person(anny_body):
         with torch.no_grad():
             v = anny_body(f.params.betas, f.params.pose, f.params.transl).vertices[0]
             uv = cam.project(f._to_camera(v))
-            d = torch.nn.functional.grid_sample(f.outside_distance(f.target)[None, None],
+            d = torch.nn.functional.grid_sample(f.outside_distance()[None, None],
                                                 (uv / 128.0 * 2.0 - 1.0)[None, None], align_corners=False,
                                                 padding_mode="border").flatten()
         return float((d > 2.0 / math.hypot(128, 128)).float().mean())
 
     with_term, without = off_share(5.0), off_share(0.0)
     assert with_term < 0.05 and with_term < 0.5 * without, (with_term, without)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="w_outside must be a finite number >= 0"):
+            FitConfig(w_outside=bad)

@@ -9,6 +9,7 @@ behind the defaults are in docs/results.md ("Measurements behind FitConfig's def
 from __future__ import annotations
 
 import ast
+import math
 from dataclasses import dataclass, fields
 
 STAGES = ("global", "body", "garments")
@@ -317,6 +318,8 @@ class FitConfig(Ablations, Runtime, PoseSpace, GarmentStage, LossWeights, Inputs
             raise ValueError(f"latent_pose_fraction must lie in [0, 1], got {self.latent_pose_fraction}")
         if self.iters < 1:
             raise ValueError(f"iters must be >= 1, got {self.iters}")
+        if not (math.isfinite(self.w_outside) and self.w_outside >= 0):
+            raise ValueError(f"w_outside must be a finite number >= 0 (0: off), got {self.w_outside}")
         if self.render_body_faces < 0:
             raise ValueError(f"render_body_faces must be >= 0 (0: the body's own mesh), got {self.render_body_faces}")
 

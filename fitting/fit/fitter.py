@@ -77,7 +77,7 @@ class Fitter(GarmentSurfaces, LatentSearch, LimbMoves, PoseBranches):
         self.target = target
         self.known = None if known is None or bool((known >= 1).all()) else known.to(target.dtype)
         self._known_levels: dict[tuple[int, int], torch.Tensor] = {}
-        self._outside_levels: dict[tuple[int, int], torch.Tensor] = {}
+        self._outside = None  # the full-resolution target's distance field (outside_term), built on first use
         self.pose_prior, self.shape_prior = pose_prior, shape_prior
         self.keypoints = keypoints
         self.optimise_focal = optimise_focal
@@ -203,14 +203,12 @@ class Fitter(GarmentSurfaces, LatentSearch, LimbMoves, PoseBranches):
             self._known_levels[(h, w)] = k = k[..., None].contiguous()
         return masks * k
 
-    def outside_distance(self, target: torch.Tensor) -> torch.Tensor:
-        """:func:`fitting.fit.objective.outside_distance` of a level's (h, w, C) target (cached)."""
-        h, w = target.shape[:2]
-        d = self._outside_levels.get((h, w))
-        if d is None:
-            known = None if self.known is None else self.known_masks(target.new_ones(h, w, 1))
-            self._outside_levels[(h, w)] = d = outside_distance(target, known)
-        return d
+    def outside_distance(self) -> torch.Tensor:
+        """(H, W) :func:`fitting.fit.objective.outside_distance` of the full-resolution target
+        and its unknown pixels (built once: every stage projects onto the full camera)."""
+        if self._outside is None:
+            self._outside = outside_distance(self.target, self.known)
+        return self._outside
 
     def current_pose(self) -> torch.Tensor:
         """The pose the body is posed with: ``params.pose`` (axis-angle), or with
@@ -317,7 +315,7 @@ class Fitter(GarmentSurfaces, LatentSearch, LimbMoves, PoseBranches):
             stage != "garments" and bool(self.garments) and c.body_free_under_garments))
         if c.w_outside > 0 and (stage != "garments" or c.outside_in_garments):
             uv = self.camera.project(self._to_camera(out.vertices[0]))
-            terms["outside"] = outside_term(uv, self.outside_distance(self.target), c.w_outside)
+            terms["outside"] = outside_term(uv, self.outside_distance(), c.w_outside)
         if self._kp_names is not None and c.w_keypoints > 0:
             terms["keypoints"] = self.keypoint_term(out, stage)
         if self._parts is not None and c.w_parts > 0 and (stage == "body" or (stage == "garments"
