@@ -4,7 +4,9 @@ People in group photos touch, so the connected components of the person mask mer
 Each person is seeded instead — by a head (a face region, or a hair / hat region that touches
 no face), or by the skeleton of one keypoint person when keypoints are given — and the seeds
 grow over the person mask, each pixel going to the seed nearest to it along paths inside the
-mask (a geodesic Voronoi split). A component of the mask that holds no
+mask (a geodesic Voronoi split) in which a vertical step costs a third of a horizontal one:
+people stand upright, so legs, a skirt or a coat's hem go to the person above them rather than to
+a neighbour whose trunk is as near sideways. A component of the mask that holds no
 seed (a person whose head is out of the frame) is a person of its own.
 """
 from __future__ import annotations
@@ -13,6 +15,8 @@ import numpy as np
 
 from fitting.labels import BACKGROUND, HEAD_IDS
 
+# cost of a vertical step of the geodesic split, against 1 for a horizontal one
+VERTICAL_STEP = 1.0 / 3.0
 # BODY_25 bones drawn as the seed of a keypoint person (neck–hips, shoulders, upper legs)
 _SEED_BONES = ((1, 8), (1, 2), (1, 5), (8, 9), (8, 12), (0, 1))
 
@@ -34,15 +38,24 @@ def _head_seeds(ids: np.ndarray, person: np.ndarray, convention: str, min_pixels
         if m.sum() >= min_pixels:
             k += 1
             markers[m] = k
-    # hair / hat regions that touch no face seed: the back of a head
+    # hair / hat regions away from every face: the back of a head. A small one near a face is
+    # that head's hair (a strand hanging beside the neck), not a person of its own.
+    faces = markers > 0
+    if faces.any():
+        heights = [np.ptp(np.nonzero(markers == j)[0]) + 1 for j in range(1, k + 1)]
+        near, small = 0.5 * float(np.median(heights)), 0.5 * faces.sum() / k
+        to_face = cv2.distanceTransform((~faces).astype(np.uint8), cv2.DIST_L2, 5)
     other = np.isin(ids, heads[:-1]) & person
     n, comp = cv2.connectedComponents(other.astype(np.uint8), connectivity=8)
-    grown = cv2.dilate((markers > 0).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     for c in range(1, n):
         m = comp == c
-        if m.sum() >= min_pixels and not (grown & m).any():
-            k += 1
-            markers[m] = k
+        size = int(m.sum())
+        if size < min_pixels:
+            continue
+        if faces.any() and (to_face[m].min() <= 2 or (to_face[m].min() <= near and size < small)):
+            continue  # touching a face (within 2 px), or small and near one
+        k += 1
+        markers[m] = k
     return _with_trunks(markers, person)
 
 
@@ -79,8 +92,9 @@ def _keypoint_seeds(people: list[np.ndarray], person: np.ndarray) -> np.ndarray:
     return markers
 
 
-def _geodesic_voronoi(markers: np.ndarray, person: np.ndarray) -> np.ndarray:
-    """Each mask pixel labelled with the marker nearest to it along paths inside the mask."""
+def _geodesic_voronoi(markers: np.ndarray, person: np.ndarray, vertical: float = VERTICAL_STEP) -> np.ndarray:
+    """Each mask pixel labelled with the marker nearest to it along paths inside the mask, a
+    vertical step costing ``vertical`` (a horizontal one 1)."""
     from skimage.graph import MCP_Geometric
 
     cost = np.where(person, 1.0, np.inf)
@@ -90,7 +104,7 @@ def _geodesic_voronoi(markers: np.ndarray, person: np.ndarray) -> np.ndarray:
         starts = np.argwhere(markers == k)
         if len(starts) == 0:
             continue
-        d, _ = MCP_Geometric(cost, fully_connected=True).find_costs(starts)
+        d, _ = MCP_Geometric(cost, fully_connected=True, sampling=(vertical, 1.0)).find_costs(starts)
         nearer = d < best
         best[nearer], out[nearer] = d[nearer], k
     out[~person] = 0

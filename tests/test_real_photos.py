@@ -149,6 +149,43 @@ def test_two_people_without_an_instance_map_are_split_and_selectable(tmp_path):
     assert np.array_equal(read_inputs(str(path), "cihp", person=1).labels, to_dig_labels(single, "cihp"))
 
 
+def test_the_split_gives_legs_to_the_person_above_them():
+    """Two people touching along a skirt band, the shorter one's trunk ending lower: each pair of
+    legs goes to the person standing over it (an isotropic geodesic split gives the taller one's
+    left leg to the shorter one, whose trunk is nearer sideways)."""
+    from fitting.people import split_people
+
+    lab = np.zeros((130, 100), np.uint8)
+    lab[30:44, 14:28], lab[26:30, 14:28] = 13, 2          # A: face, hair; shorter, head lower
+    lab[44:72, 2:46] = 5
+    lab[2:16, 62:76], lab[0:2, 62:76] = 13, 2             # B: taller
+    lab[16:72, 46:98] = 5
+    lab[72:92, 2:98] = 12                                 # one skirt band across both
+    for x in (6, 26, 48, 74):
+        lab[92:128, x:x + 12] = 16
+    inst = split_people(lab, to_dig_labels(lab, "cihp"), "cihp")
+    owner = [int(np.bincount(inst[92:128, x:x + 12].ravel()).argmax()) for x in (6, 26, 48, 74)]
+    a, b = int(inst[35, 20]), int(inst[8, 68])
+    assert a != b and owner == [a, a, b, b]
+    assert set(np.unique(inst)) == {0, 1, 2}
+
+
+def test_a_strand_of_hair_beside_the_neck_is_not_a_person():
+    """A small hair region a little apart from a face (long hair falling beside the neck) is that
+    head's hair; a head-sized hair region far from every face (the back of a head) is a person."""
+    from fitting.people import split_people
+
+    lab = two_people()
+    lab[26:40, 20:23] = 2                                 # a strand 2 px left of the left body's
+    lab[24:40, 23:25] = 0                                 # upper, apart from the face by a gap
+    inst = split_people(lab, to_dig_labels(lab, "cihp"), "cihp")
+    assert set(np.unique(inst)) == {0, 1, 2}
+    back = two_people()
+    back[10:24, 53:67] = 2                                # the right person seen from behind
+    inst = split_people(back, to_dig_labels(back, "cihp"), "cihp")
+    assert set(np.unique(inst)) == {0, 1, 2} and inst[15, 20] != inst[15, 60]
+
+
 def test_a_person_cut_by_the_border_keeps_the_legs(anny_body):
     """A body whose legs leave the frame (the label map holds it down to the hips) is fitted with
     its feet below the frame: the pixels past the border are unknown, not background."""
