@@ -1,8 +1,8 @@
 """Splitting a label map of several people into people, when no instance map is given.
 
 People in group photos touch, so the connected components of the person mask merge them.
-Each person is seeded instead — by a head (a face region, or a hair / hat region that touches
-no face), or by the skeleton of one keypoint person when keypoints are given — and the seeds
+Each person is seeded instead — by a head (a face region, or a hair / hat region that neither
+touches a face nor is a small region near one: the back of a head), or by the skeleton of one keypoint person when keypoints are given — and the seeds
 grow over the person mask, each pixel going to the seed nearest to it along paths inside the
 mask (a geodesic Voronoi split) in which a vertical step costs a third of a horizontal one:
 people stand upright, so legs, a skirt or a coat's hem go to the person above them rather than to
