@@ -153,7 +153,8 @@ def build_fitter(inputs: FitInputs, config=None, body_spec: str = "anny", device
         regions = {k: crop.to_crop_pixels(xy, sw, sh) for k, xy in inputs.part_regions.items()}
     fitter = Fitter(body, garment_models, target, cam, config, pose_prior, shape_prior, kp, inputs.body_init,
                     optimise_focal=inputs.camera is None, device=device, progress=progress,
-                    known=torch.from_numpy(known), facing_away=away, head=head, part_regions=regions)
+                    known=torch.from_numpy(known), facing_away=away, head=head, part_regions=regions,
+                    beyond_known=config.crop_margin >= 0 and config.outside_past_crop)
     return fitter, cam, full_cam, crop
 
 

@@ -814,6 +814,24 @@ def test_outside_term_brings_the_body_onto_the_person(anny_body):
                                                 padding_mode="border").flatten()
         return float((d > 2.0 / math.hypot(128, 128)).float().mean())
 
+    # a crop (beyond_known): the body moved sideways out of the window costs more the farther
+    # it goes; the whole photo: past its border nothing is known, so no more than at it; and
+    # past the crop's bottom (legs behind a table) nothing either
+    def outside_at(dx, dy, beyond_known):
+        f = Fitter(anny_body, {}, target, cam, FitConfig(), init={"transl": transl[0].numpy()},
+                   beyond_known=beyond_known)
+        f.params.pose.data[0, 0] = pose[0, 0]
+        f.params.transl.data[0, 0] += dx
+        f.params.transl.data[0, 1] += dy
+        o = anny_body(f.params.betas, f.params.pose, f.params.transl)
+        return f.loss("body", o, f.coarse_target)[1]["outside"]
+
+    crop = [outside_at(s, 0.0, True) for s in (1.0, 2.0)]
+    photo = [outside_at(s, 0.0, False) for s in (1.0, 2.0)]
+    assert crop[1] > crop[0] > photo[0] and crop[1] - crop[0] > 2.0 * abs(photo[1] - photo[0])
+    down = [outside_at(0.0, s, True) for s in (0.6, 1.2)]
+    assert down == pytest.approx([outside_at(0.0, s, False) for s in (0.6, 1.2)], rel=1e-4)
+
     with_term, without = off_share(5.0), off_share(0.0)
     assert with_term < 0.05 and with_term < 0.5 * without, (with_term, without)
     for bad in (-1.0, float("nan")):

@@ -439,5 +439,16 @@ def test_outside_term_values_and_its_slope():
     outside_term(uv, d, 2.0).backward()
     assert float(uv.grad[3, 0]) > 0.0  # descending moves it left, to the person
     assert float(uv.grad[:3].abs().sum()) == 0.0
-    far = torch.tensor([[20.5, 80.5]])  # below the image: the border's value
-    assert float(outside_term(far, d, 1.0)) == pytest.approx(11.0 / 50.0, rel=1e-5)
+    # below a border with the photo's background past it (a crop): the border's value plus the
+    # way back to it, which pulls it up
+    far = torch.tensor([[20.5, 80.5]], requires_grad=True)
+    term = outside_term(far, d, 1.0, known)
+    assert float(term) == pytest.approx((11.0 + 50.5) / 50.0, rel=1e-5)
+    term.backward()
+    assert float(far.grad[0, 1]) == pytest.approx(1.0 / 50.0, rel=1e-4) and float(far.grad[0, 0]) > 0.0
+    assert float(outside_term(far.detach(), d, 1.0)) == pytest.approx(11.0 / 50.0, rel=1e-5)  # the whole photo
+    # past an unknown border (the photo's own edge): nothing, however far
+    edge = torch.tensor([[90.0, 12.5]], requires_grad=True)
+    term = outside_term(edge, d, 1.0, known)
+    term.backward()
+    assert float(term) == 0.0 and float(edge.grad.abs().sum()) == 0.0

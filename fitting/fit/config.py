@@ -125,6 +125,13 @@ class LossWeights:
             ``../shared/real_dev`` it raised the body IoU per person by 0.048 ± 0.025
             (docs/results.md). (Default: 5.0)
         outside_in_garments: the outside term in the ``garments`` stage too. (Default: False)
+        outside_past_crop: a body point projecting past the crop's top, left or right border
+            onto the photo's background costs its distance back to the border too
+            (``Fitter(beyond_known=True)``): the window shows only the person's surroundings,
+            and an arm reaching out of it would be scored over the background. Not past the
+            bottom, where legs may be hidden by a table or the row in front. Off by default: on
+            real_dev it moved the person IoU by +0.009 ± 0.011 and eval-synthetic's NC by
+            −0.99 ± 0.63 points (docs/results.md). (Default: False)
         w_pose_prior: the pose prior's energy E(θ) (``pose_space='angles'``). (Default: 0.02)
         w_shape_prior: the shape prior's energy E(β). (Default: 0.01)
         w_latent: ‖z − z̄‖² of each garment code, z̄ the code the latent search chose. (Default: 0.05)
@@ -145,6 +152,7 @@ class LossWeights:
     parts_in_garments: bool = False
     w_outside: float = 5.0
     outside_in_garments: bool = False
+    outside_past_crop: bool = False
     w_pose_prior: float = 0.02
     w_shape_prior: float = 0.01
     w_latent: float = 0.05

@@ -66,18 +66,29 @@ class Fitter(GarmentSurfaces, LatentSearch, LimbMoves, PoseBranches):
         known: (H, W) float, 1 where the target says something, 0 on unknown pixels (labels no
             model represents, pixels outside the photo): those pixels count in no loss term.
             None: every pixel is known.
+        beyond_known: the target is a window of a larger labelled photo (a crop), so what lies
+            past its known top, left and right border is the photo's background: the outside
+            term pulls a body point projecting there back (:func:`fitting.fit.objective.outside_term`).
+            False: the target is the whole photo, and past its border nothing is known.
     """
 
     def __init__(self, body: BodyModel, garments: dict[str, GarmentModel], target: torch.Tensor, camera: Camera,
                  config: FitConfig = FitConfig(), pose_prior=None, shape_prior=None, keypoints: Keypoints | None = None,
                  init: dict | None = None, optimise_focal: bool = False, device: str = "auto", progress=None,
                  known: torch.Tensor | None = None, facing_away: bool = False, head: torch.Tensor | None = None,
-                 part_regions: dict[str, np.ndarray] | None = None):
+                 part_regions: dict[str, np.ndarray] | None = None, beyond_known: bool = False):
         self.body, self.config, self.camera = body, config, camera
         self.target = target
         self.known = None if known is None or bool((known >= 1).all()) else known.to(target.dtype)
         self._known_levels: dict[tuple[int, int], torch.Tensor] = {}
         self._outside = None  # the full-resolution target's distance field (outside_term), built on first use
+        # the border pixels with the photo's background past them (outside_term), None: none. Not
+        # the bottom: a body's lower part past it is what a table or the row in front hides,
+        # which a label map cannot tell from background
+        self._beyond = None
+        if beyond_known:
+            self._beyond = (self.known if self.known is not None else torch.ones(target.shape[:2], dtype=target.dtype)).clone()
+            self._beyond[-1] = 0.0
         self.pose_prior, self.shape_prior = pose_prior, shape_prior
         self.keypoints = keypoints
         self.optimise_focal = optimise_focal
@@ -315,7 +326,7 @@ class Fitter(GarmentSurfaces, LatentSearch, LimbMoves, PoseBranches):
             stage != "garments" and bool(self.garments) and c.body_free_under_garments))
         if c.w_outside > 0 and (stage != "garments" or c.outside_in_garments):
             uv = self.camera.project(self._to_camera(out.vertices[0]))
-            terms["outside"] = outside_term(uv, self.outside_distance(), c.w_outside)
+            terms["outside"] = outside_term(uv, self.outside_distance(), c.w_outside, self._beyond)
         if self._kp_names is not None and c.w_keypoints > 0:
             terms["keypoints"] = self.keypoint_term(out, stage)
         if self._parts is not None and c.w_parts > 0 and (stage == "body" or (stage == "garments"

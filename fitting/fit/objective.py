@@ -46,18 +46,29 @@ def outside_distance(target: torch.Tensor, known: torch.Tensor | None = None) ->
     return torch.as_tensor(d / math.hypot(w, h), dtype=target.dtype)
 
 
-def outside_term(uv: torch.Tensor, distance: torch.Tensor, weight: float) -> torch.Tensor:
+def outside_term(uv: torch.Tensor, distance: torch.Tensor, weight: float,
+                 beyond: torch.Tensor | None = None) -> torch.Tensor:
     """``weight`` · mean over the body's vertices of D(π(v)), D the distance field of
-    :func:`outside_distance` sampled bilinearly at each projected vertex (beyond the image:
-    its border's value). Every vertex of a body lies inside the body's own silhouette, so each
-    should project onto the person or an unknown pixel. The soft IoU is flat in where a limb
-    lies once it is wholly off the silhouette (an arm held out over the background costs the
-    same at any angle), and its render gradient is sampled; this term slopes towards the person
-    and is exact. uv: (V, 2) pixels; distance: (H, W)."""
+    :func:`outside_distance` sampled bilinearly at each projected vertex (beyond the image: the
+    border's value). Every vertex of a body lies inside the body's own silhouette, so each should
+    project onto the person or an unknown pixel. The soft IoU is flat in where a limb lies once
+    it is wholly off the silhouette (an arm held out over the background costs the same at any
+    angle), and its render gradient is sampled; this term slopes towards the person and is exact.
+
+    ``beyond``: (H, W), 1 at the border pixels past which the photo's background lies (the
+    image is a crop of it): a vertex past such a pixel also costs its distance to the border
+    (over the diagonal), so legs hanging out of a half-body crop are pulled back; past a 0 (the
+    photo's own edge), or with ``beyond`` None, nothing more. uv: (V, 2) pixels; distance: (H, W)."""
     h, w = distance.shape
     grid = torch.stack([uv[:, 0] / w * 2.0 - 1.0, uv[:, 1] / h * 2.0 - 1.0], -1)[None, None]
     d = torch.nn.functional.grid_sample(distance[None, None], grid.to(distance.dtype), mode="bilinear",
-                                        padding_mode="border", align_corners=False)
+                                        padding_mode="border", align_corners=False)[0, 0, 0]
+    if beyond is not None:
+        inside = torch.stack([uv[:, 0].clamp(0.0, float(w)), uv[:, 1].clamp(0.0, float(h))], -1)
+        col = inside[:, 0].detach().long().clamp(0, w - 1)
+        row = inside[:, 1].detach().long().clamp(0, h - 1)
+        past = (uv - inside).norm(dim=-1) / math.hypot(w, h) * (beyond[row, col] >= 0.5).to(uv.dtype)
+        d = d + past.to(d.dtype)
     return weight * d.mean()
 
 
