@@ -121,6 +121,8 @@ def build_fitter(inputs: FitInputs, config=None, body_spec: str = "anny", device
     from fitting.part_keypoints import keypoints_facing_away
 
     config = config or FitConfig()
+    if inputs.keypoints is None and not config.limb_flips_from_parts:
+        config = replace(config, limb_flip_at=0.0)  # no keypoint file: the flips are noise (FitConfig)
     h, w = inputs.labels.shape
     garment_models = {g: load_garment_model(g, weights, skinning=(skinning == "learned")) for g in inputs.garments}
     body = load_body_model(body_spec)
@@ -247,7 +249,7 @@ def run_fit(inputs: FitInputs, out: str, config=None, body_spec: str = "anny", d
                                 "part_regions": {k: int(len(xy)) for k, xy in (inputs.part_regions or {}).items()}
                                 if config.w_parts > 0 else {},
                                 "fit": "placed" if place_only else "fitted", "skinning": skinning,
-                                "config": {k: v for k, v in vars(config).items()}},
+                                "config": {k: v for k, v in vars(fitter.config).items()}},
                   photo=inputs.photo, image_size=(w, h), crop=crop)
     return result
 

@@ -186,6 +186,27 @@ def test_a_strand_of_hair_beside_the_neck_is_not_a_person():
     assert set(np.unique(inst)) == {0, 1, 2} and inst[15, 20] != inst[15, 60]
 
 
+def test_limb_flips_need_a_keypoint_file(tmp_path):
+    """From a label map alone (the only keypoints placed from the part labels) the fit makes no
+    limb flips unless ``limb_flips_from_parts``; with a keypoint file it does."""
+    from fitting.fit import FitConfig
+    from fitting.fit_command import build_fitter, read_inputs
+
+    lab = two_people()[:, :45]
+    seg = tmp_path / "seg.png"
+    Image.fromarray(lab).save(seg)
+    kp = tmp_path / "kp.json"
+    joints = np.zeros((25, 3))
+    joints[[1, 2, 5, 8, 9, 12], :] = [[27, 26, 1], [14, 28, 1], [40, 28, 1], [27, 70, 1], [20, 70, 1], [34, 70, 1]]
+    kp.write_text(json.dumps({"people": [{"pose_keypoints_2d": joints.ravel().tolist()}]}))
+    alone = read_inputs(str(seg), "cihp", garments="upper")
+    with_file = read_inputs(str(seg), "cihp", keypoints=str(kp), garments="upper")
+    cfg = FitConfig(iters=3)
+    assert build_fitter(alone, cfg)[0].config.limb_flip_at == 0.0
+    assert build_fitter(alone, FitConfig(iters=3, limb_flips_from_parts=True))[0].config.limb_flip_at == 0.3
+    assert build_fitter(with_file, cfg)[0].config.limb_flip_at == 0.3
+
+
 def test_a_person_cut_by_the_border_keeps_the_legs(anny_body):
     """A body whose legs leave the frame (the label map holds it down to the hips) is fitted with
     its feet below the frame: the pixels past the border are unknown, not background."""

@@ -231,6 +231,11 @@ class PoseSpace:
         limb_flip_at: at this fraction of the ``body`` stage each limb's depth-mirrored
             alternatives are scored by the stage's loss and the best kept (the silhouette and
             keypoints barely tell mirrored limbs apart); 0: off. (Default: 0.3)
+        limb_flips_from_parts: the flips also without a keypoint file, when the only keypoints
+            are those placed from the parser's part labels. Off: from a label map alone the
+            loss cannot tell the alternatives apart either, and the flips it picked cost
+            real_dev 0.007 ± 0.002 of person IoU and 0.029 ± 0.012 of body IoU
+            (docs/results.md). (Default: False)
     """
 
     pose_prior: str = "cmu_mb"
@@ -243,6 +248,7 @@ class PoseSpace:
     global_keypoints: str = "auto"
     lift_limbs: bool = True
     limb_flip_at: float = 0.3
+    limb_flips_from_parts: bool = False
 
 
 @dataclass(frozen=True)
