@@ -57,7 +57,7 @@ def outside_term(uv: torch.Tensor, distance: torch.Tensor, weight: float,
 
     ``beyond``: (H, W), 1 at the border pixels past which the photo's background lies (the
     image is a crop of it): a vertex past such a pixel also costs its distance to the border
-    (over the diagonal), so legs hanging out of a half-body crop are pulled back; past a 0 (the
+    (over the diagonal), so an arm reaching out of the crop is pulled back; past a 0 (the
     photo's own edge), or with ``beyond`` None, nothing more. uv: (V, 2) pixels; distance: (H, W)."""
     h, w = distance.shape
     grid = torch.stack([uv[:, 0] / w * 2.0 - 1.0, uv[:, 1] / h * 2.0 - 1.0], -1)[None, None]
