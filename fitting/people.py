@@ -2,14 +2,17 @@
 
 People in group photos touch, so the connected components of the person mask merge them.
 Each person is seeded instead — by a head (a face region, or a hair / hat region that neither
-touches a face nor is a small region near one: the back of a head), or by the skeleton of one keypoint person when keypoints are given — and the seeds
-grow over the person mask, each pixel going to the seed nearest to it along paths inside the
-mask (a geodesic Voronoi split) in which a vertical step costs a third of a horizontal one:
-people stand upright, so legs, a skirt or a coat's hem go to the person above them rather than to
-a neighbour whose trunk is as near sideways. A component of the mask that holds no
+touches a face nor is a small region near one: the back of a head), or by the skeleton of one
+keypoint person when keypoints are given — and the seeds grow over the person mask, each
+pixel going to the seed nearest to it along paths inside the mask (a geodesic Voronoi split)
+in which a vertical step costs a third of a horizontal one: people stand upright, so legs, a
+skirt or a coat's hem go to the person above them rather than to a neighbour whose trunk is as
+near sideways. A component of the mask that holds no
 seed (a person whose head is out of the frame) is a person of its own.
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -52,7 +55,8 @@ def _head_seeds(ids: np.ndarray, person: np.ndarray, convention: str, min_pixels
         size = int(m.sum())
         if size < min_pixels:
             continue
-        if faces.any() and (to_face[m].min() <= 2 or (to_face[m].min() <= near and size < small)):
+        gap = float(to_face[m].min()) if faces.any() else math.inf
+        if gap <= 2 or (gap <= near and size < small):
             continue  # touching a face (within 2 px), or small and near one
         k += 1
         markers[m] = k

@@ -176,8 +176,8 @@ def test_a_strand_of_hair_beside_the_neck_is_not_a_person():
     from fitting.people import split_people
 
     lab = two_people()
-    lab[26:40, 20:23] = 2                                 # a strand 2 px left of the left body's
-    lab[24:40, 23:25] = 0                                 # upper, apart from the face by a gap
+    lab[26:40, 20:23] = 2                                 # a strand of hair 3 px below the face
+    lab[24:40, 23:25] = 0                                 # (rows 24-25 stay upper), a gap beside it
     inst = split_people(lab, to_dig_labels(lab, "cihp"), "cihp")
     assert set(np.unique(inst)) == {0, 1, 2}
     back = two_people()
